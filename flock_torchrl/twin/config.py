@@ -1,0 +1,85 @@
+"""Building the twin's config dataclasses from YAML files and `key=value` overrides.
+
+`load_config(FleetConfig, "conf/twin/fleet.yaml", ["n_agents=3", "vehicle.model=hummingbird"])`
+reads the file, applies the overrides (values parsed as YAML), and builds the dataclass; each
+dataclass validates itself in `__post_init__`, so a bad value fails here, before any work,
+with a message that names it. Unknown keys are errors too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from flock_torchrl.twin.scale import TwinConfigError
+
+T = TypeVar("T")
+
+
+def parse_overrides(overrides: list[str]) -> dict[str, Any]:
+    """`["a.b=1", "c=[1, 2]"]` -> `{"a": {"b": 1}, "c": [1, 2]}`."""
+    tree: dict[str, Any] = {}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise TwinConfigError(f"override {item!r} must look like key=value")
+        node = tree
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise TwinConfigError(f"override {item!r} sets inside a non-mapping key")
+        node[leaf] = yaml.safe_load(text)
+    return tree
+
+
+def merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def build(cls: type[T], values: dict[str, Any], prefix: str = "") -> T:
+    """The dataclass `cls` from a nested dict; nested dataclass fields from nested dicts."""
+    if not isinstance(values, dict):
+        raise TwinConfigError(f"{prefix or 'config'} must be a mapping, got {values!r}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise TwinConfigError(f"unknown config key(s) {[prefix + k for k in unknown]}; "
+                              f"known: {sorted(known)}")
+    kwargs = {}
+    for name, value in values.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = build(hint, value, f"{prefix}{name}.")
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as error:
+        raise TwinConfigError(f"{prefix or cls.__name__}: {error}") from error
+
+
+def load_config(cls: type[T], path: str | Path | None = None,
+                overrides: list[str] | None = None) -> T:
+    values: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise TwinConfigError(f"config file {str(path)!r} does not exist")
+        values = yaml.safe_load(path.read_text()) or {}
+    return build(cls, merge(values, parse_overrides(overrides or [])))
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    return dataclasses.asdict(config)
