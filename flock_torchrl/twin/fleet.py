@@ -1,0 +1,404 @@
+"""`flock-fleet`: the physical stand-in, N rotorpy multirotors that speak MAVLink over UDP.
+
+Each UAV i is MAVLink system `system_id_base + i` on its own UDP socket (`base_port + i`; PX4
+SITL's instance i uses 14580 + i the same way) and talks to the twin at `twin_base_port + i`
+(protocol.py lists the messages). It starts from a task layout (`layouts_td(task, 1,
+layout_seed)`: formation, target, obstacles) with the task's start velocity and flies in real
+time at `vehicle.physics_rate_hz`:
+
+- a fresh velocity set-point (received within `command_timeout_s`) is followed;
+- otherwise the UAV holds the position where the set-points stopped (PX4's offboard-loss
+  habit) and logs `failsafe_hold`; the next fresh set-point resumes it (`failsafe_recovered`);
+- at every task step (dt = 0.05 task s) the fleet applies the task's rules to its own true
+  state (`dynamics.detect_collisions`, `update_status`): an arrived or collided UAV holds
+  where it stopped, ignores set-points and reports its status in HEARTBEAT.
+
+The episode ends when no UAV flies or after `max_steps` steps. With `out_dir` the fleet writes
+`trajectory/` (a `TensorDict.memmap` `[1, T + 1]` with `rollout.STATE_KEYS`, task units),
+`metrics.json` (`metrics.evaluate_metrics` of that trajectory), `summary.json` and `events.jsonl`.
+Undecodable datagrams are logged (`malformed_packet`) and ignored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import selectors
+import signal
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from flock_torchrl import dynamics as dyn
+from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.rollout import STATE_KEYS, layouts_td
+from flock_torchrl.task import TaskConfig
+from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.events import EventLog
+from flock_torchrl.twin.protocol import Encoder, UAV_COMPONENT, decode_datagram, setpoint_problem
+from flock_torchrl.twin.scale import TwinScale, enu_to_ned, finite_positive, require
+from flock_torchrl.twin.vehicle import Multicopter, VehicleConfig
+
+MAX_DATAGRAM = 65535
+
+
+def _port(name: str, value: int, count: int, allow_zero: bool) -> None:
+    low = 0 if allow_zero else 1
+    require(isinstance(value, int) and low <= value <= 65535 - count,
+            f"{name}={value!r} must be a port in [{low}, {65535 - count}]")
+
+
+@dataclass
+class FleetConfig:
+    n_agents: int = 6  # N UAVs
+    n_obstacles: int = 6  # M obstacles of the layout
+    max_steps: int = 150  # episode length in task steps
+    layout_seed: int = 0  # the layout is layouts_td(task, 1, layout_seed)
+    host: str = "127.0.0.1"  # the UAVs' sockets bind here
+    base_port: int = 14580  # UAV i binds base_port + i (0: any free port)
+    twin_host: str = "127.0.0.1"  # where the twin (or a link relay) listens
+    twin_base_port: int = 14540  # UAV i sends to twin_base_port + i
+    twin_ports: list[int] = field(default_factory=list)  # explicit twin ports (overrides base)
+    system_id_base: int = 1  # UAV i is MAVLink system system_id_base + i
+    telemetry_rate_hz: float = 20.0  # LOCAL_POSITION_NED per UAV per second
+    heartbeat_rate_hz: float = 1.0
+    command_timeout_s: float = 0.5  # no fresh set-point for this long: hold position
+    position_noise_m: float = 0.0  # std of Gaussian noise on reported positions
+    velocity_noise_mps: float = 0.0  # std of Gaussian noise on reported velocities
+    noise_seed: int = 0
+    silent_uavs: list[int] = field(default_factory=list)  # these UAVs stop reporting ...
+    silent_after_s: float = math.inf  # ... after this many seconds (fault injection)
+    linger_s: float = 0.5  # keep serving this long after the episode ends
+    out_dir: str | None = None  # where trajectory/, metrics.json, summary.json go
+    scale: TwinScale = field(default_factory=TwinScale)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.n_agents, int) and 1 <= self.n_agents <= 250,
+                f"fleet.n_agents={self.n_agents!r} must be an int in [1, 250]")
+        require(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
+                f"fleet.n_obstacles={self.n_obstacles!r} must be an int >= 0")
+        require(isinstance(self.max_steps, int) and self.max_steps >= 1,
+                f"fleet.max_steps={self.max_steps!r} must be an int >= 1")
+        require(isinstance(self.layout_seed, int), f"fleet.layout_seed={self.layout_seed!r} "
+                                                   f"must be an int")
+        _port("fleet.base_port", self.base_port, self.n_agents, allow_zero=True)
+        _port("fleet.twin_base_port", self.twin_base_port, self.n_agents, allow_zero=False)
+        require(not self.twin_ports or (len(self.twin_ports) == self.n_agents and all(
+            isinstance(p, int) and 0 < p <= 65535 for p in self.twin_ports)),
+                f"fleet.twin_ports={self.twin_ports!r} must be empty or {self.n_agents} ports")
+        require(isinstance(self.system_id_base, int)
+                and 1 <= self.system_id_base <= 255 - self.n_agents,
+                f"fleet.system_id_base={self.system_id_base!r} must be in "
+                f"[1, {255 - self.n_agents}]")
+        for name in ("telemetry_rate_hz", "heartbeat_rate_hz", "command_timeout_s"):
+            finite_positive(f"fleet.{name}", getattr(self, name))
+        require(self.telemetry_rate_hz <= self.vehicle.physics_rate_hz,
+                f"fleet.telemetry_rate_hz={self.telemetry_rate_hz!r} must be <= "
+                f"vehicle.physics_rate_hz={self.vehicle.physics_rate_hz!r}")
+        for name in ("position_noise_m", "velocity_noise_mps", "linger_s"):
+            value = getattr(self, name)
+            require(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
+                    f"fleet.{name}={value!r} must be a finite number >= 0")
+        require(all(isinstance(i, int) and 0 <= i < self.n_agents for i in self.silent_uavs),
+                f"fleet.silent_uavs={self.silent_uavs!r} must be UAV indices in "
+                f"[0, {self.n_agents - 1}]")
+        require(isinstance(self.silent_after_s, (int, float)) and self.silent_after_s >= 0,
+                f"fleet.silent_after_s={self.silent_after_s!r} must be >= 0")
+
+    def task(self) -> TaskConfig:
+        return TaskConfig().replace(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
+                                    max_steps=self.max_steps)
+
+    def twin_addresses(self) -> list[tuple[str, int]]:
+        ports = self.twin_ports or [self.twin_base_port + i for i in range(self.n_agents)]
+        return [(self.twin_host, port) for port in ports]
+
+
+class FleetUAV:
+    """One UAV: its vehicle, socket, encoder and autopilot state."""
+
+    def __init__(self, index: int, system_id: int, vehicle: Multicopter, sock: socket.socket,
+                 twin_addr: tuple[str, int], start_velocity_ned: np.ndarray):
+        self.index, self.system_id = index, system_id
+        self.vehicle, self.sock, self.twin_addr = vehicle, sock, twin_addr
+        self.encoder = Encoder(system_id, UAV_COMPONENT)
+        self.setpoint_ned = start_velocity_ned  # the start velocity counts as the first command
+        self.setpoint_time = 0.0  # fleet clock of the last accepted set-point
+        self.setpoint_stamp = -1  # its time_boot_ms (the twin's clock)
+        self.holding = False
+        self.hold_position: np.ndarray | None = None
+        self.status = dyn.FLYING
+
+
+class Fleet:
+    def __init__(self, cfg: FleetConfig, events: EventLog | None = None):
+        self.cfg = cfg
+        self.task = cfg.task()
+        self.scale = cfg.scale
+        out = Path(cfg.out_dir) if cfg.out_dir else None
+        self.events = events or EventLog("fleet", out / "events.jsonl" if out else None)
+        layout = layouts_td(self.task, 1, cfg.layout_seed)[0]
+        self.layout = layout
+        self.target = layout["target_pos"].double().numpy()
+        self.obstacle_pos = layout["obstacle_pos"]
+        self.obstacle_radius = layout["obstacle_radius"]
+        start = layout["agents", "pos"].double().numpy()
+        towards = self.target - start.mean(0)
+        heading = math.atan2(towards[1], towards[0])
+        start_vel = (self.task.start_speed_fraction * self.task.v_max
+                     * np.array([math.cos(heading), math.sin(heading)]))
+        self.rng = np.random.default_rng(cfg.noise_seed)
+        self.selector = selectors.DefaultSelector()
+        self.uavs: list[FleetUAV] = []
+        for i, twin_addr in enumerate(cfg.twin_addresses()):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind((cfg.host, cfg.base_port + i if cfg.base_port else 0))
+            sock.setblocking(False)
+            vehicle = Multicopter(cfg.vehicle, self.scale.task_to_enu(start[i]),
+                                  self.scale.task_vel_to_enu(start_vel))
+            uav = FleetUAV(i, cfg.system_id_base + i, vehicle, sock, twin_addr,
+                           self.scale.task_vel_to_ned(start_vel))
+            self.uavs.append(uav)
+            self.selector.register(sock, selectors.EVENT_READ, uav)
+        self.start_heading = heading
+        self.clock = 0.0  # simulated seconds since start
+        self.wall_start = time.monotonic()
+        self.max_lag_s = 0.0
+        self.records: list[dict[str, np.ndarray]] = []
+        self.headings = np.full(cfg.n_agents, heading)
+        self.has_collided = np.zeros(cfg.n_agents, dtype=bool)
+        self.stop_requested = False
+
+    @property
+    def ports(self) -> list[int]:
+        return [uav.sock.getsockname()[1] for uav in self.uavs]
+
+    # ------------------------------------------------------------------ receiving
+    def _receive(self, timeout: float) -> None:
+        for key, _ in self.selector.select(timeout=timeout):
+            uav: FleetUAV = key.data
+            while True:
+                try:
+                    data, addr = uav.sock.recvfrom(MAX_DATAGRAM)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as error:  # ICMP unreachable while the twin is down
+                    self.events.log("socket_error", uav=uav.index, error=str(error))
+                    break
+                messages, errors = decode_datagram(data)
+                for reason in errors:
+                    self.events.log("malformed_packet", uav=uav.index, reason=reason,
+                                    size=len(data))
+                for message in messages:
+                    self._handle(uav, message)
+
+    def _handle(self, uav: FleetUAV, message) -> None:
+        kind = message.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            problem = setpoint_problem(message, uav.system_id)
+            if problem is not None:
+                self.events.log("rejected_setpoint", uav=uav.index, reason=problem)
+            elif message.time_boot_ms <= uav.setpoint_stamp:
+                self.events.log("out_of_order_setpoint", uav=uav.index,
+                                stamp_ms=message.time_boot_ms, newest_ms=uav.setpoint_stamp)
+            else:
+                uav.setpoint_stamp = message.time_boot_ms
+                uav.setpoint_ned = np.array([message.vx, message.vy, message.vz])
+                uav.setpoint_time = self.clock
+        elif kind == "TIMESYNC" and message.tc1 == 0:
+            self._send(uav, uav.encoder.timesync(int(self.clock * 1e9), message.ts1))
+
+    def _can_send(self, uav: FleetUAV) -> bool:
+        return not (uav.index in self.cfg.silent_uavs and self.clock >= self.cfg.silent_after_s)
+
+    def _send(self, uav: FleetUAV, data: bytes) -> None:
+        if not self._can_send(uav):
+            return
+        try:
+            uav.sock.sendto(data, uav.twin_addr)
+        except OSError as error:
+            self.events.log("socket_error", uav=uav.index, error=str(error))
+
+    # ------------------------------------------------------------------ autopilot
+    def _velocity_command(self, uav: FleetUAV) -> np.ndarray:
+        """The ENU velocity set-point of the UAV's inner loop for this physics step."""
+        fresh = self.clock - uav.setpoint_time <= self.cfg.command_timeout_s
+        should_hold = uav.status != dyn.FLYING or not fresh
+        if should_hold and not uav.holding:
+            uav.holding, uav.hold_position = True, uav.vehicle.position.copy()
+            if uav.status == dyn.FLYING:
+                self.events.log("failsafe_hold", uav=uav.index, clock=round(self.clock, 3),
+                                since_setpoint_s=round(self.clock - uav.setpoint_time, 3))
+        elif not should_hold and uav.holding:
+            uav.holding = False
+            self.events.log("failsafe_recovered", uav=uav.index, clock=round(self.clock, 3))
+        if uav.holding:
+            return uav.vehicle.hold_velocity(uav.hold_position)
+        n, e, d = uav.setpoint_ned
+        return np.array([e, n, -d])
+
+    # ------------------------------------------------------------------ task rules
+    def true_state(self) -> dict[str, np.ndarray]:
+        pos = np.stack([self.scale.enu_to_task(u.vehicle.position) for u in self.uavs])
+        vel = np.stack([self.scale.enu_vel_to_task(u.vehicle.velocity) for u in self.uavs])
+        return {"pos": pos, "vel": vel}
+
+    def _apply_task_rules(self) -> None:
+        state = self.true_state()
+        pos = torch.as_tensor(state["pos"], dtype=torch.float32).unsqueeze(0)
+        status = torch.as_tensor([[u.status for u in self.uavs]], dtype=torch.long)
+        active = status == dyn.FLYING
+        collisions = dyn.detect_collisions(
+            dyn.pairwise_distance(pos),
+            dyn.obstacle_surface_distance(pos, self.obstacle_pos.unsqueeze(0),
+                                          self.obstacle_radius.unsqueeze(0)),
+            active, self.task.d1, self.task.d3)
+        new_status = dyn.update_status(status, pos, self.layout["target_pos"].unsqueeze(0),
+                                       self.task.target_radius, collisions, True)[0]
+        self.has_collided |= collisions.any[0].numpy()
+        speed = np.linalg.norm(state["vel"], axis=-1)
+        moving = speed > 1e-6
+        self.headings = np.where(moving, np.arctan2(state["vel"][:, 1], state["vel"][:, 0]),
+                                 self.headings)
+        for uav, value in zip(self.uavs, new_status.tolist()):
+            if value != uav.status:
+                uav.status = value
+                self.events.log("status", uav=uav.index, status=value,
+                                step=len(self.records))
+                self._send(uav, uav.encoder.uav_heartbeat(uav.status, True))
+        self._record(state)
+
+    def _record(self, state: dict[str, np.ndarray]) -> None:
+        self.records.append({"pos": state["pos"], "vel": state["vel"],
+                             "heading": self.headings.copy(),
+                             "status": np.array([u.status for u in self.uavs]),
+                             "has_collided": self.has_collided.copy()})
+
+    def trajectory(self) -> TensorDict:
+        """The recorded true states as a `[1, T + 1]` tensordict with `STATE_KEYS`, padded to
+        `max_steps + 1` with the final state (as `rollout.fly_episodes` does)."""
+        records = self.records + [self.records[-1]] * (self.task.max_steps + 1 - len(self.records))
+        steps = len(records)
+
+        def stack(name, dtype):
+            return torch.as_tensor(np.stack([r[name] for r in records]), dtype=dtype)
+
+        agents = TensorDict({"pos": stack("pos", torch.float32), "vel": stack("vel", torch.float32),
+                             "heading": stack("heading", torch.float32),
+                             "status": stack("status", torch.long),
+                             "has_collided": stack("has_collided", torch.bool)},
+                            batch_size=[steps, self.cfg.n_agents])
+        td = TensorDict({"agents": agents,
+                         "target_pos": self.layout["target_pos"].expand(steps, 2).clone(),
+                         "obstacle_pos": self.layout["obstacle_pos"].expand(
+                             steps, *self.layout["obstacle_pos"].shape).clone(),
+                         "obstacle_radius": self.layout["obstacle_radius"].expand(
+                             steps, *self.layout["obstacle_radius"].shape).clone()},
+                        batch_size=[steps])
+        return td.select(*STATE_KEYS).unsqueeze(0)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        physics_dt = 1.0 / cfg.vehicle.physics_rate_hz
+        task_dt = self.scale.to_seconds(self.task.dt)
+        ticks_per_step = max(1, round(task_dt / physics_dt))
+        ticks_per_telemetry = max(1, round(cfg.vehicle.physics_rate_hz / cfg.telemetry_rate_hz))
+        ticks_per_heartbeat = max(1, round(cfg.vehicle.physics_rate_hz / cfg.heartbeat_rate_hz))
+        self.events.log("started", ports=self.ports, twin=[list(u.twin_addr) for u in self.uavs],
+                        system_ids=[u.system_id for u in self.uavs],
+                        layout_seed=cfg.layout_seed)
+        self.wall_start = time.monotonic()
+        self._record(self.true_state())
+        tick, end_tick = 0, None
+        while not self.stop_requested:
+            if tick % ticks_per_heartbeat == 0:
+                for uav in self.uavs:
+                    self._send(uav, uav.encoder.uav_heartbeat(uav.status, uav.holding))
+            if tick % ticks_per_telemetry == 0:
+                self._send_telemetry()
+            lag = time.monotonic() - self.wall_start - self.clock
+            self.max_lag_s = max(self.max_lag_s, lag)
+            self._receive(timeout=max(0.0, -lag))
+            for uav in self.uavs:
+                uav.vehicle.step(self._velocity_command(uav))
+            tick += 1
+            self.clock = tick * physics_dt
+            if end_tick is None and tick % ticks_per_step == 0:
+                self._apply_task_rules()
+                steps = len(self.records) - 1
+                if steps >= self.task.max_steps or all(u.status != dyn.FLYING for u in self.uavs):
+                    end_tick = tick + round(cfg.linger_s / physics_dt)
+                    self.events.log("episode_end", steps=steps,
+                                    status=[u.status for u in self.uavs])
+            if end_tick is not None and tick >= end_tick:
+                break
+        return self.finish()
+
+    def _send_telemetry(self) -> None:
+        time_ms = int(round(self.clock * 1000))
+        for uav in self.uavs:
+            pos, vel = enu_to_ned(uav.vehicle.position), enu_to_ned(uav.vehicle.velocity)
+            if self.cfg.position_noise_m:
+                pos = pos + self.rng.normal(0.0, self.cfg.position_noise_m, 3)
+            if self.cfg.velocity_noise_mps:
+                vel = vel + self.rng.normal(0.0, self.cfg.velocity_noise_mps, 3)
+            self._send(uav, uav.encoder.local_position(time_ms, pos, vel))
+
+    def finish(self) -> dict[str, Any]:
+        wall = time.monotonic() - self.wall_start
+        summary = {"steps": len(self.records) - 1, "sim_s": self.clock, "wall_s": wall,
+                   "real_time_factor": self.clock / wall if wall > 0 else None,
+                   "max_lag_s": self.max_lag_s, "final_status": [u.status for u in self.uavs],
+                   "events": dict(self.events.counts)}
+        traj = self.trajectory()
+        summary["metrics"] = evaluate_metrics(traj, self.task)
+        if self.cfg.out_dir:
+            out = Path(self.cfg.out_dir)
+            out.mkdir(parents=True, exist_ok=True)
+            traj.memmap(out / "trajectory")
+            (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=1))
+            (out / "summary.json").write_text(json.dumps(
+                {**summary, "config": asdict(self.cfg)}, indent=1, default=str))
+        self.events.log("finished", **{k: v for k, v in summary.items() if k != "metrics"})
+        self.close()
+        return summary
+
+    def close(self) -> None:
+        for uav in self.uavs:
+            self.selector.unregister(uav.sock)
+            uav.sock.close()
+        self.selector.close()
+        self.events.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="flock-fleet", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=None, help="YAML file, e.g. conf/twin/fleet.yaml")
+    parser.add_argument("overrides", nargs="*", help="key=value, e.g. n_agents=6 out_dir=runs/f")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = load_config(FleetConfig, args.config, args.overrides)
+    fleet = Fleet(cfg)
+
+    def stop(*_):
+        fleet.stop_requested = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    print(json.dumps({"fleet_ports": fleet.ports}), flush=True)
+    summary = fleet.run()
+    print(json.dumps({k: summary[k] for k in ("steps", "real_time_factor", "final_status")}),
+          flush=True)
+
+
+if __name__ == "__main__":
+    main()
