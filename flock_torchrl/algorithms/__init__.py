@@ -4,6 +4,8 @@ from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, En
                                              TrainingHyperparameters, build_config,
                                              flatten_active_agents)
 from flock_torchrl.algorithms.ddpg import DDPG, DDPGConfig
+from flock_torchrl.algorithms.maddpg import MADDPG
+from flock_torchrl.algorithms.td3 import TD3, TD3Config
 
-__all__ = ["Algorithm", "AlgorithmConfigError", "DDPG", "DDPGConfig", "EnvInfo",
-           "TrainingHyperparameters", "build_config", "flatten_active_agents"]
+__all__ = ["DDPG", "MADDPG", "TD3", "Algorithm", "AlgorithmConfigError", "DDPGConfig", "EnvInfo",
+           "TD3Config", "TrainingHyperparameters", "build_config", "flatten_active_agents"]

@@ -99,7 +99,12 @@ def build_config(config_class: type, values: dict[str, Any]):
         raise AlgorithmConfigError(f"{config_class.__name__}: {error}") from error
     validate = getattr(config, "validate", None)
     if callable(validate):
-        validate()
+        try:
+            validate()
+        except AlgorithmConfigError:
+            raise
+        except ValueError as error:  # a user's config may raise plain ValueError
+            raise AlgorithmConfigError(f"{config_class.__name__}: {error}") from error
     return config
 
 

@@ -76,9 +76,8 @@ class DDPG(Algorithm):
         task = env_info.task if config.scale_observations else None
         actor = (make_bcddpg_actor(sizes, net, task) if config.actor == "bcddpg"
                  else make_mlp_actor(sizes, net, task)).to(device)
-        critic = make_critic(sizes, net, task).to(device)
-        self.loss = DDPGLoss(actor_network=actor, value_network=critic, delay_actor=True,
-                             delay_value=True)
+        critic = self._make_critic(sizes, net, task).to(device)
+        self.loss, critic_params = self._make_loss(actor, critic)
         self.loss.set_keys(reward=("agents", "reward"), done=("agents", "done"),
                            terminated=("agents", "terminated"),
                            state_action_value=("agents", "state_action_value"))
@@ -86,8 +85,8 @@ class DDPG(Algorithm):
         self.target_updater = SoftUpdate(self.loss, tau=hparams.tau)
         self.actor_optimizer = torch.optim.Adam(
             list(self.loss.actor_network_params.flatten_keys().values()), lr=hparams.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(
-            list(self.loss.value_network_params.flatten_keys().values()), lr=hparams.critic_lr)
+        self.critic_optimizer = torch.optim.Adam(list(critic_params.flatten_keys().values()),
+                                                 lr=hparams.critic_lr)
         self.noise = AdditiveGaussianModule(
             spec=env_info.action_spec[("agents", "action")], sigma_init=config.noise_sigma_init,
             sigma_end=config.noise_sigma_end, action_key=("agents", "action"),
@@ -97,6 +96,16 @@ class DDPG(Algorithm):
         self._exploration = TensorDictSequential(actor, self.noise)
         self._observation_keys = OBS_KEYS + (["neighbour_history"] if config.actor == "bcddpg"
                                              else [])
+
+    def _make_critic(self, sizes: dict[str, int], net: NetworkConfig, task):
+        """Q(s_i, a_i) of one UAV."""
+        return make_critic(sizes, net, task)
+
+    def _make_loss(self, actor, critic):
+        """The torchrl loss over `actor` and `critic`, and the critic parameters it trains."""
+        loss = DDPGLoss(actor_network=actor, value_network=critic, delay_actor=True,
+                        delay_value=True)
+        return loss, loss.value_network_params
 
     @property
     def policy(self):
@@ -118,12 +127,8 @@ class DDPG(Algorithm):
     def update(self, sample: TensorDictBase) -> dict[str, torch.Tensor]:
         losses = self.loss(sample)
         total = losses["loss_actor"] + losses["loss_value"]
-        penalty = None
-        if self.config.action_penalty > 0:
-            # keeps the actor off tanh's flat tails, where DDPG's gradient vanishes
-            inputs = sample.select(*self._actor.in_keys, strict=False)
-            pre = self._actor(inputs).get(("agents", "action_preactivation"))
-            penalty = pre.pow(2).mean()
+        penalty = self._action_penalty(sample)
+        if penalty is not None:
             total = total + self.config.action_penalty * penalty
         self.actor_optimizer.zero_grad(set_to_none=True)
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -140,6 +145,14 @@ class DDPG(Algorithm):
         if penalty is not None:
             out["action_preactivation_sq"] = penalty.detach()
         return out
+
+    def _action_penalty(self, sample: TensorDictBase) -> torch.Tensor | None:
+        """mean(pre-tanh action^2): keeps the actor off tanh's flat tails, where the gradient
+        vanishes; None when `action_penalty` is 0."""
+        if self.config.action_penalty == 0:
+            return None
+        inputs = sample.select(*self._actor.in_keys, strict=False)
+        return self._actor(inputs).get(("agents", "action_preactivation")).pow(2).mean()
 
     def _clip(self, optimizer: torch.optim.Optimizer) -> None:
         if self.hparams.max_grad_norm is not None:

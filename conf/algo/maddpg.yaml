@@ -1,0 +1,19 @@
+# MADDPG: decentralized actors, a critic over every UAV's observation and action.
+_target_: flock_torchrl.algorithms.maddpg.MADDPG  # the Algorithm class
+name: maddpg  # names the run folder
+actor: bcddpg  # bcddpg (sub-actors + LSTM + coupler) | mlp
+network:
+  activation: relu  # hidden activation
+  sub_actor_widths: [64, 64]  # hidden widths of each BCDDPG sub-actor
+  lstm_hidden: 64  # LSTM size of the neighbour sub-actor
+  coupler_widths: [128, 128]  # hidden widths of the coupler
+  actor_widths: [256, 256]  # hidden widths of the mlp actor
+  critic_widths: [256, 256]  # centralized Q_i(s, a) hidden widths
+  egocentric: true  # own observation in the UAV's heading frame (the others' in the world frame)
+  final_layer_init: 0.003  # output layers of actor and critic start in U(-x, x); null: torch default
+noise_sigma_init: 0.15  # Gaussian exploration noise std at the start (independent per UAV)
+noise_sigma_end: 0.03  # ... after noise_anneal_fraction of experiment.total_frames
+noise_anneal_fraction: 0.5
+scale_observations: true  # divide features by task constants so all are of order one
+reward_scale: 0.1  # rewards reach the critic multiplied by this
+action_penalty: 0.01  # weight of mean(pre-tanh action^2) in the actor loss; 0: off

@@ -1,0 +1,23 @@
+# TD3: twin critics, target-policy smoothing, delayed actor updates (torchrl TD3Loss).
+_target_: flock_torchrl.algorithms.td3.TD3  # the Algorithm class
+name: td3  # names the run folder
+actor: bcddpg  # bcddpg (sub-actors + LSTM + coupler) | mlp
+network:
+  activation: relu  # hidden activation
+  sub_actor_widths: [64, 64]  # hidden widths of each BCDDPG sub-actor
+  lstm_hidden: 64  # LSTM size of the neighbour sub-actor
+  coupler_widths: [128, 128]  # hidden widths of the coupler
+  actor_widths: [256, 256]  # hidden widths of the mlp actor
+  critic_widths: [256, 256]  # Q(s_i, a_i) hidden widths (each twin critic)
+  egocentric: true  # networks see vectors in each UAV's heading frame
+  final_layer_init: 0.003  # output layers of actor and critic start in U(-x, x); null: torch default
+noise_sigma_init: 0.15  # Gaussian exploration noise std at the start (independent per UAV)
+noise_sigma_end: 0.03  # ... after noise_anneal_fraction of experiment.total_frames
+noise_anneal_fraction: 0.5
+scale_observations: true  # divide features by task constants so all are of order one
+reward_scale: 0.1  # rewards reach the critics multiplied by this
+action_penalty: 0.01  # weight of mean(pre-tanh action^2) in the actor loss; 0: off
+num_critics: 2  # twin critics; the target is the smallest estimate
+policy_noise: 0.2  # std of the clipped noise on the target actor's action
+noise_clip: 0.5  # that noise lies in [-noise_clip, noise_clip]
+policy_delay: 2  # actor and target updates every policy_delay critic updates

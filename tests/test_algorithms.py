@@ -1,0 +1,228 @@
+"""Every algorithm plug-in through the one training loop, and a user's algorithm by config alone."""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict.nn import TensorDictSequential
+from test_training import EASY, TINY, arrival_rate, train_config
+from torchrl.modules import AdditiveGaussianModule
+
+from flock_torchrl import CONF_DIR
+from flock_torchrl.algorithms import Algorithm, flatten_active_agents
+from flock_torchrl.checkpoint import load_trained_policy, restore
+from flock_torchrl.config import TrainConfigError, train_config_from_hydra
+from flock_torchrl.experiment import Experiment
+from flock_torchrl.models import NetworkConfig, make_critic, make_mlp_actor
+from flock_torchrl.models.central import CentralQ
+from flock_torchrl.policies import make_policy
+from flock_torchrl.rollout import layouts_td
+
+OFF_POLICY = [("td3", []), ("td3", ["algo.actor=mlp"]), ("maddpg", []),
+              ("maddpg", ["algo.actor=mlp"])]
+
+
+@pytest.mark.parametrize("algo, extra", OFF_POLICY)
+def test_tiny_training_of_each_algorithm_writes_a_policy_that_flies(algo, extra, tmp_path):
+    stats = Experiment(train_config(f"algo={algo}", *extra), tmp_path).train()
+    assert stats["frames"] == 1024 and stats["updates"] > 0
+    assert all(torch.isfinite(torch.tensor(stats[k])) for k in ("loss_value", "q_value"))
+    policy = load_trained_policy(tmp_path)
+    assert policy.name == algo
+    task = policy.config.env.task_config().replace(crash_on_collision=True)
+    rate = arrival_rate(policy.module, task, layouts_td(task, 4, 2_000_000))
+    assert 0.0 <= rate <= 1.0
+
+
+@pytest.mark.parametrize("algo", ["td3", "maddpg"])
+def test_each_algorithm_learns_the_easy_task(algo, tmp_path):
+    experiment = Experiment(train_config(*EASY, f"algo={algo}"), tmp_path)
+    experiment.train()
+    task = experiment.eval_task
+    layouts = layouts_td(task, 64, 2_000_000)
+    learned = arrival_rate(experiment.algorithm.policy, task, layouts)
+    random = arrival_rate(make_policy("random", task), task, layouts)
+    assert learned >= 0.8 and learned > random + 0.5, (learned, random)
+
+
+@pytest.mark.parametrize("algo", ["td3", "maddpg"])
+def test_resume_is_exact_for_each_algorithm(algo, tmp_path):
+    straight = Experiment(train_config(f"algo={algo}"), tmp_path / "straight")
+    straight.train()
+    Experiment(train_config(f"algo={algo}"), tmp_path / "split").train(stop_after_frames=512)
+    second = Experiment(train_config(f"algo={algo}"), tmp_path / "split")
+    restore(second, tmp_path / "split")
+    second.train()
+    expected = straight.algorithm.loss.state_dict()
+    got = second.algorithm.loss.state_dict()
+    assert expected.keys() == got.keys()
+    for name in expected:
+        assert torch.equal(expected[name], got[name]), name
+
+
+def test_td3_updates_the_actor_every_policy_delay_critic_updates(tmp_path):
+    experiment = Experiment(train_config("algo=td3", "algo.policy_delay=3"), tmp_path)
+    experiment.train(stop_after_frames=128)  # before warm-up ends: stored, not yet updated
+    algorithm = experiment.algorithm
+    assert algorithm.critic_updates == 0
+    actor = lambda: [p.clone() for p in algorithm.policy.parameters()]
+    critic = lambda: [p.clone() for p in algorithm.loss.qvalue_network_params.values(True, True)]
+    changed = lambda a, b: any(not torch.equal(x, y) for x, y in zip(a, b))
+    for step in (1, 2, 3):
+        before_actor, before_critic = actor(), critic()
+        algorithm.update(experiment.buffer.sample())
+        assert changed(before_critic, critic())
+        assert changed(before_actor, actor()) == (step == 3), step
+
+
+# ---------------------------------------------------------------- the centralized critic
+def test_central_critic_reads_the_other_uavs_but_not_those_no_longer_flying():
+    torch.manual_seed(0)
+    n, obs, act = 4, 7, 2
+    q = CentralQ(n, obs, act, [32], "relu", torch.ones(obs), torch.ones(obs))
+    own, world = torch.randn(3, n, obs), torch.randn(3, n, obs)
+    action, status = torch.rand(3, n, act) * 2 - 1, torch.zeros(3, n, dtype=torch.long)
+    base = q(own, world, action, status)
+    assert base.shape == (3, n, 1)
+    moved = action.clone()
+    moved[:, 2] = -moved[:, 2]
+    changed = (q(own, world, moved, status) - base).abs().squeeze(-1) > 1e-6
+    assert changed[:, [0, 1, 3]].all()  # every other UAV's value depends on UAV 2's action
+    status[:, 2] = 1  # UAV 2 arrived: what it observes and does no longer counts
+    world_moved = world.clone()
+    world_moved[:, 2] = 9.0
+    others = [0, 1, 3]
+    assert torch.allclose(q(own, world_moved, moved, status)[:, others],
+                          q(own, world, action, status)[:, others])
+
+
+def test_maddpg_losses_ignore_uavs_that_are_no_longer_flying(tmp_path):
+    experiment = Experiment(train_config("algo=maddpg"), tmp_path)
+    experiment.train(stop_after_frames=256)
+    sample = experiment.buffer.sample().clone()
+    assert sample.get("agents").batch_size == torch.Size([64, 6])  # steps, UAVs
+    active = sample.get(("agents", "active"))
+    active[:, 0] = False
+    loss = experiment.algorithm.loss
+    reference = loss(sample.clone())
+    poisoned = sample.clone()
+    poisoned.get(("next", "agents", "reward"))[:, 0] = 1e6
+    got = loss(poisoned)
+    assert torch.allclose(reference["loss_value"], got["loss_value"])
+    assert torch.isfinite(got["loss_value"])
+
+
+# ---------------------------------------------------------------- a user's own algorithm
+@dataclass
+class OneStepConfig:
+    noise_sigma: float = 0.3
+    widths: tuple = (64, 64)
+
+    def validate(self):
+        if self.noise_sigma < 0:
+            raise ValueError(f"algo.noise_sigma={self.noise_sigma} must be >= 0")
+
+
+class OneStepLoss(torch.nn.Module):
+    """A critic of the immediate reward and an actor that climbs it (DPG with gamma = 0)."""
+
+    def __init__(self, actor, critic):
+        super().__init__()
+        self.actor, self.critic = actor, critic
+
+    def forward(self, sample):
+        q_taken = self.critic(sample.clone()).get(("agents", "state_action_value"))
+        loss_value = (q_taken - sample.get(("next", "agents", "reward"))).pow(2).mean()
+        proposed = self.critic(self.actor(sample.select("agents").clone()))
+        loss_actor = -proposed.get(("agents", "state_action_value")).mean()
+        return loss_actor, loss_value
+
+
+class OneStepAlgorithm(Algorithm):
+    """Defined outside the package; `algo._target_` names it (see `user_algo_dir`)."""
+
+    config_class = OneStepConfig
+
+    def __init__(self, config, env_info, hparams, device):
+        super().__init__(config, env_info, hparams, device)
+        net = NetworkConfig(actor_widths=list(config.widths), critic_widths=list(config.widths),
+                            egocentric=True)
+        self.actor = make_mlp_actor(env_info.observation_sizes, net, env_info.task)
+        critic = make_critic(env_info.observation_sizes, net, env_info.task)
+        self.loss = OneStepLoss(self.actor, critic)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=hparams.actor_lr)
+        self.critic_opt = torch.optim.Adam(critic.parameters(), lr=hparams.critic_lr)
+        noise = AdditiveGaussianModule(spec=env_info.action_spec[("agents", "action")],
+                                       sigma_init=config.noise_sigma, sigma_end=config.noise_sigma,
+                                       action_key=("agents", "action"))
+        self.explore = TensorDictSequential(self.actor, noise)
+
+    @property
+    def policy(self):
+        return self.actor
+
+    @property
+    def exploration_policy(self):
+        return self.explore
+
+    def process_batch(self, batch):
+        keys = ["obs_target", "obs_neighbours", "obs_obstacles", "observation"]
+        flat = flatten_active_agents(batch, keys + ["action"], ["reward"])
+        flat.set(("next", "agents", "reward"), flat.get(("next", "agents", "reward")) * 0.1)
+        return flat
+
+    def update(self, sample):
+        loss_actor, loss_value = self.loss(sample)
+        self.actor_opt.zero_grad()
+        loss_actor.backward()
+        self.actor_opt.step()
+        self.critic_opt.zero_grad()
+        loss_value.backward()
+        self.critic_opt.step()
+        return {"loss_actor": loss_actor.detach(), "loss_value": loss_value.detach()}
+
+    def state_dict(self):
+        return {"loss": self.loss.state_dict(), "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict()}
+
+    def load_state_dict(self, state):
+        self.loss.load_state_dict(state["loss"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+
+
+@pytest.fixture
+def user_algo_dir(tmp_path) -> Path:
+    """A user's config folder: `algo/one_step.yaml` pointing at the class in this file."""
+    folder = tmp_path / "my_conf"
+    (folder / "algo").mkdir(parents=True)
+    (folder / "algo" / "one_step.yaml").write_text(
+        f"_target_: {__name__}.OneStepAlgorithm\nname: one_step\nnoise_sigma: 0.3\n"
+        f"widths: [64, 64]\n")
+    return folder
+
+
+def compose_user(folder: Path, *overrides):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return train_config_from_hydra(compose("config", overrides=[
+            f"hydra.searchpath=[file://{folder}]", "algo=one_step", *overrides]))
+
+
+def test_a_user_algorithm_plugged_by_config_alone_learns(user_algo_dir, tmp_path):
+    cfg = compose_user(user_algo_dir, *[o for o in EASY if not o.startswith("algo.")])
+    assert cfg.algorithm_class() is OneStepAlgorithm
+    experiment = Experiment(cfg, tmp_path / "run")
+    experiment.train()
+    task = experiment.eval_task
+    layouts = layouts_td(task, 64, 2_000_000)
+    learned = arrival_rate(experiment.algorithm.policy, task, layouts)
+    random = arrival_rate(make_policy("random", task), task, layouts)
+    assert learned >= 0.8 and learned > random + 0.5, (learned, random)
+    assert load_trained_policy(tmp_path / "run").name == "one_step"
+
+
+def test_a_user_algorithm_setting_is_checked_by_its_own_config(user_algo_dir):
+    with pytest.raises(TrainConfigError, match="noise_sigma"):
+        compose_user(user_algo_dir, *TINY, "algo.noise_sigma=-1")
