@@ -14,6 +14,8 @@ from flock_torchrl.envs.layout import Layouts, sample_layouts
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
 LAYOUT_KEYS = ("target_pos", "obstacle_pos", "obstacle_radius", ("agents", "pos"))
+# taken from the tensordict too by reset(td, set_state=True, set_motion=True), where present
+MOTION_KEYS = (("agents", "vel"), ("agents", "heading"), ("agents", "status"))
 
 
 class FlockingEnv(EnvBase):
@@ -24,6 +26,9 @@ class FlockingEnv(EnvBase):
     state (`("agents", "pos" | "vel" | "heading" | "status" | "has_collided")`, `"target_pos"`,
     `"obstacle_pos"`, `"obstacle_radius"`, `"step_count"`). `reset(td, set_state=True)` starts the
     episodes from the layout in `td`; `"_reset"` `[B, 1]` restarts only the flagged episodes.
+    `reset(td, set_state=True, set_motion=True)` also takes the `MOTION_KEYS` that `td` holds
+    (velocity, heading, status) instead of the start values: a mid-flight state, as the digital
+    twin's mirror needs.
 
     Args:
         num_envs: B, episodes stepped at once.
@@ -180,11 +185,16 @@ class FlockingEnv(EnvBase):
         idx = (torch.arange(self.num_envs, device=self.device) if mask is None
                else mask.nonzero().squeeze(-1))
         if idx.numel():
+            motion = {}
             if kwargs.get("set_state") and tensordict is not None:
                 layouts = self._layouts_from(tensordict, idx)
+                if kwargs.get("set_motion"):
+                    present = tensordict.keys(include_nested=True)
+                    motion = {key[-1]: tensordict.get(key)[idx].to(self.device)
+                              for key in MOTION_KEYS if key in present}
             else:
                 layouts = self._draw_layouts(idx.numel())
-            self._start_episodes(idx, layouts)
+            self._start_episodes(idx, layouts, motion)
         return self._observe()
 
     def _layouts_from(self, tensordict: TensorDictBase, idx: torch.Tensor) -> Layouts:
@@ -197,7 +207,8 @@ class FlockingEnv(EnvBase):
                        tensordict.get("obstacle_pos")[idx].to(self.device),
                        tensordict.get("obstacle_radius")[idx].to(self.device))
 
-    def _start_episodes(self, idx: torch.Tensor, layouts: Layouts) -> None:
+    def _start_episodes(self, idx: torch.Tensor, layouts: Layouts,
+                        motion: dict[str, torch.Tensor] | None = None) -> None:
         towards = layouts.target_pos - layouts.agent_pos.mean(-2)
         heading = torch.atan2(towards[:, 1], towards[:, 0]).unsqueeze(-1).expand(-1, self.n_agents)
         speed = self.task.start_speed_fraction * self.task.v_max
@@ -205,7 +216,7 @@ class FlockingEnv(EnvBase):
                   "vel": torch.stack((torch.cos(heading), torch.sin(heading)), -1) * speed,
                   "status": dyn.FLYING, "has_collided": False, "target_pos": layouts.target_pos,
                   "obstacle_pos": layouts.obstacle_pos, "obstacle_radius": layouts.obstacle_radius,
-                  "step_count": 0}
+                  "step_count": 0, **(motion or {})}
         for name, value in values.items():
             current = getattr(self, name)
             # out of place: tensordicts returned earlier share these tensors

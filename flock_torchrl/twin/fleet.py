@@ -6,7 +6,9 @@ SITL's instance i uses 14580 + i the same way) and talks to the twin at `twin_ba
 layout_seed)`: formation, target, obstacles) with the task's start velocity and flies in real
 time at `vehicle.physics_rate_hz`:
 
-- a fresh velocity set-point (received within `command_timeout_s`) is followed;
+- a fresh velocity set-point (received within `command_timeout_s`) is followed; one stamped
+  older than the newest taken is dropped as out of order, unless it is more than 1 s older
+  (the twin restarted, its clock with it);
 - otherwise the UAV holds the position where the set-points stopped (PX4's offboard-loss
   habit) and logs `failsafe_hold`; the next fresh set-point resumes it (`failsafe_recovered`);
 - at every task step (dt = 0.05 task s) the fleet applies the task's rules to its own true
@@ -47,6 +49,7 @@ from flock_torchrl.twin.scale import TwinScale, enu_to_ned, finite_positive, req
 from flock_torchrl.twin.vehicle import Multicopter, VehicleConfig
 
 MAX_DATAGRAM = 65535
+CLOCK_RESET_MS = 1000  # a set-point this much older than the newest: the twin restarted
 
 
 def _port(name: str, value: int, count: int, allow_zero: bool) -> None:
@@ -206,10 +209,13 @@ class Fleet:
             problem = setpoint_problem(message, uav.system_id)
             if problem is not None:
                 self.events.log("rejected_setpoint", uav=uav.index, reason=problem)
-            elif message.time_boot_ms <= uav.setpoint_stamp:
+            elif uav.setpoint_stamp - CLOCK_RESET_MS < message.time_boot_ms <= uav.setpoint_stamp:
                 self.events.log("out_of_order_setpoint", uav=uav.index,
                                 stamp_ms=message.time_boot_ms, newest_ms=uav.setpoint_stamp)
             else:
+                if message.time_boot_ms <= uav.setpoint_stamp:
+                    self.events.log("setpoint_clock_reset", uav=uav.index,
+                                    stamp_ms=message.time_boot_ms, newest_ms=uav.setpoint_stamp)
                 uav.setpoint_stamp = message.time_boot_ms
                 uav.setpoint_ned = np.array([message.vx, message.vy, message.vz])
                 uav.setpoint_time = self.clock
@@ -271,8 +277,9 @@ class Fleet:
         for uav, value in zip(self.uavs, new_status.tolist()):
             if value != uav.status:
                 uav.status = value
-                self.events.log("status", uav=uav.index, status=value,
-                                step=len(self.records))
+                self.events.log("status", uav=uav.index, status=value, step=len(self.records),
+                                with_uav=bool(collisions.with_uav[0, uav.index]),
+                                with_obstacle=bool(collisions.with_obstacle[0, uav.index]))
                 self._send(uav, uav.encoder.uav_heartbeat(uav.status, True))
         self._record(state)
 

@@ -1,0 +1,457 @@
+"""`flock-twin`: the twin server. It listens for each UAV's telemetry on its own UDP port
+(`base_port + i`, PX4 SITL's offboard port of instance i when the base is 14540), estimates
+every UAV's state (estimator.py), keeps a `FlockingEnv` mirror (num_envs = 1) in that state and,
+in `central` mode, flies the fleet with a policy: every control step (the task's dt) it resets
+the mirror to the estimated state (`reset(td, set_state=True, set_motion=True)`), runs the
+policy on the mirror's observation, turns each action into a velocity with the task's motion
+rule and sends it as a SET_POSITION_TARGET_LOCAL_NED to the address the UAV's telemetry came
+from. `monitor` mode estimates and mirrors but sends no set-point.
+
+Safety: a UAV whose newest sample is older than `stale_after_s` is stale and gets no set-point
+(the fleet's failsafe then holds it); in the mirror it sits at its last estimate with zero
+velocity. Events (`stale`, `recovered`, `desync`, `resynced`, `malformed_packet`,
+`out_of_order_sample`, `foreign_system`, `fleet_clock_reset`, `status`) go to `events.jsonl`.
+After each step the mirror is stepped with the same actions: its prediction of the next state
+against the next estimate is the digital model's one-step error (`model_error`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import selectors
+import signal
+import socket
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from flock_torchrl import dynamics as dyn
+from flock_torchrl.envs.flocking import FlockingEnv
+from flock_torchrl.envs.history import NEIGHBOUR_HISTORY, NEIGHBOUR_OBS
+from flock_torchrl.rollout import layouts_td
+from flock_torchrl.task import TaskConfig
+from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
+from flock_torchrl.twin.events import EventLog
+from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, Encoder,
+                                         decode_datagram)
+from flock_torchrl.twin.scale import TwinScale, finite_positive, require
+
+MODES = ("central", "monitor")
+MAX_DATAGRAM = 65535
+CLOCK_RESET_S = 2.0  # a sample this much older than the newest means the fleet restarted
+TIMESYNC_KEEP = 5  # replies kept; the one with the smallest round trip sets the offset
+
+
+@dataclass
+class TwinConfig:
+    n_agents: int = 6  # must match the fleet
+    n_obstacles: int = 6
+    max_steps: int = 150
+    layout_seed: int = 0  # the twin knows the scene: layouts_td(task, 1, layout_seed)
+    host: str = "127.0.0.1"
+    base_port: int = 14540  # UAV i's telemetry arrives at base_port + i (0: any free ports)
+    ports: list[int] = field(default_factory=list)  # explicit ports per UAV (overrides base)
+    system_id_base: int = 1  # UAV i is MAVLink system system_id_base + i
+    system_id: int = 255  # the twin's own MAVLink system id (a ground station's usual one)
+    mode: str = "central"  # central: command every UAV; monitor: estimate and mirror only
+    policy: str = "apf_spread"  # a registered controller name or a trained run / policy.pt
+    stale_after_s: float = 0.3  # newest sample older than this: stale, no set-point
+    desync_innovation: float = 0.05  # task units: innovation above this ...
+    desync_samples: int = 3  # ... for this many samples in a row flags desync
+    heartbeat_rate_hz: float = 1.0
+    timesync_rate_hz: float = 1.0
+    altitude_gain: float = 1.0  # /s: vertical set-point per metre of altitude error
+    duration_s: float = 60.0  # the twin stops after this long ...
+    done_linger_s: float = 0.5  # ... or this long after every UAV reported arrived/collided
+    out_dir: str | None = None  # events.jsonl, ticks.jsonl, summary.json
+    ready_file: str | None = None  # {"ports": [...]} written once the sockets are bound
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    scale: TwinScale = field(default_factory=TwinScale)
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.n_agents, int) and 1 <= self.n_agents <= 250,
+                f"twin.n_agents={self.n_agents!r} must be an int in [1, 250]")
+        require(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
+                f"twin.n_obstacles={self.n_obstacles!r} must be an int >= 0")
+        require(isinstance(self.max_steps, int) and self.max_steps >= 1,
+                f"twin.max_steps={self.max_steps!r} must be an int >= 1")
+        require(isinstance(self.base_port, int) and 0 <= self.base_port <= 65535 - self.n_agents,
+                f"twin.base_port={self.base_port!r} must be a port in "
+                f"[0, {65535 - self.n_agents}]")
+        require(not self.ports or (len(self.ports) == self.n_agents and all(
+            isinstance(p, int) and 0 < p <= 65535 for p in self.ports)),
+                f"twin.ports={self.ports!r} must be empty or {self.n_agents} ports")
+        require(isinstance(self.system_id_base, int)
+                and 1 <= self.system_id_base <= 255 - self.n_agents,
+                f"twin.system_id_base={self.system_id_base!r} must be in "
+                f"[1, {255 - self.n_agents}]")
+        require(isinstance(self.system_id, int) and 1 <= self.system_id <= 255 and not (
+            self.system_id_base <= self.system_id < self.system_id_base + self.n_agents),
+                f"twin.system_id={self.system_id!r} must be in [1, 255] and not a UAV's id")
+        require(self.mode in MODES, f"twin.mode={self.mode!r} must be one of {MODES}")
+        require(isinstance(self.policy, str) and self.policy != "",
+                f"twin.policy={self.policy!r} must be a policy name or path")
+        for name in ("stale_after_s", "desync_innovation", "heartbeat_rate_hz",
+                     "timesync_rate_hz", "altitude_gain", "duration_s", "done_linger_s"):
+            finite_positive(f"twin.{name}", getattr(self, name))
+        require(isinstance(self.desync_samples, int) and self.desync_samples >= 1,
+                f"twin.desync_samples={self.desync_samples!r} must be an int >= 1")
+
+    def task(self) -> TaskConfig:
+        return TaskConfig().replace(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
+                                    max_steps=self.max_steps)
+
+
+class TwinUAV:
+    """What the twin knows of one UAV."""
+
+    def __init__(self, index: int, system_id: int, sock: socket.socket, cfg: TwinConfig,
+                 heading: float):
+        self.index, self.system_id, self.sock = index, system_id, sock
+        self.track = KalmanTrack(cfg.estimator)
+        self.fleet_addr: tuple[str, int] | None = None
+        self.offset: float | None = None  # fleet clock - twin clock, seconds
+        self.offset_source = "none"
+        self.timesync: deque[tuple[float, float]] = deque(maxlen=TIMESYNC_KEEP)  # (rtt, offset)
+        self.newest_stamp_ms: int | None = None
+        self.down_m: float | None = None
+        self.status = dyn.FLYING
+        self.heading = heading  # the heading of the last commanded velocity
+        self.stale = True
+        self.ever_heard = False
+        self.acquired = False  # was fresh once
+        self.desync_run = 0
+        self.desync = False
+        self.samples = 0
+        self.commands = 0
+        self.max_command_age_s = 0.0
+        self.innovations: list[float] = []
+        self.model_errors: list[float] = []
+        self.predicted_pos: np.ndarray | None = None  # mirror's prediction for the next step
+
+
+class TwinServer:
+    def __init__(self, cfg: TwinConfig, events: EventLog | None = None):
+        from flock_torchrl.evaluate import load_policy
+
+        self.cfg = cfg
+        self.task = cfg.task()
+        self.scale = cfg.scale
+        out = Path(cfg.out_dir) if cfg.out_dir else None
+        self.out = out
+        self.events = events or EventLog("twin", out / "events.jsonl" if out else None)
+        self.layout = layouts_td(self.task, 1, cfg.layout_seed)
+        self.policy = load_policy(cfg.policy, self.task) if cfg.mode == "central" else None
+        self.history: deque[torch.Tensor] = deque(
+            maxlen=self.policy.history_length if self.policy else 1)
+        self.mirror = FlockingEnv(num_envs=1, task=self.task)
+        # a mid-flight mirror state may hold arrived or collided UAVs, or none flying
+        self.mirror._allow_done_after_reset = True
+        start = self.layout["agents", "pos"][0]
+        towards = self.layout["target_pos"][0] - start.mean(0)
+        self.start_heading = math.atan2(float(towards[1]), float(towards[0]))
+        self.selector = selectors.DefaultSelector()
+        self.uavs: list[TwinUAV] = []
+        for i in range(cfg.n_agents):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            port = cfg.ports[i] if cfg.ports else (cfg.base_port + i if cfg.base_port else 0)
+            sock.bind((cfg.host, port))
+            sock.setblocking(False)
+            uav = TwinUAV(i, cfg.system_id_base + i, sock, cfg, self.start_heading)
+            self.uavs.append(uav)
+            self.selector.register(sock, selectors.EVENT_READ, uav)
+        self.encoder = Encoder(cfg.system_id, TWIN_COMPONENT)
+        self.start = time.monotonic()
+        self.ticks: list[dict[str, Any]] = []
+        self.stop_requested = False
+        if cfg.ready_file:
+            path = Path(cfg.ready_file)
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(json.dumps({"ports": self.ports}))
+            tmp.replace(path)
+
+    @property
+    def ports(self) -> list[int]:
+        return [uav.sock.getsockname()[1] for uav in self.uavs]
+
+    def now(self) -> float:
+        return time.monotonic() - self.start
+
+    # ------------------------------------------------------------------ receiving
+    def _receive(self, timeout: float) -> None:
+        for key, _ in self.selector.select(timeout=timeout):
+            uav: TwinUAV = key.data
+            while True:
+                try:
+                    data, addr = uav.sock.recvfrom(MAX_DATAGRAM)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as error:
+                    self.events.log("socket_error", uav=uav.index, error=str(error))
+                    break
+                received = self.now()
+                messages, errors = decode_datagram(data)
+                for reason in errors:
+                    self.events.log("malformed_packet", uav=uav.index, reason=reason,
+                                    size=len(data))
+                for message in messages:
+                    if message.get_srcSystem() != uav.system_id:
+                        self.events.log("foreign_system", uav=uav.index,
+                                        system_id=message.get_srcSystem())
+                        continue
+                    uav.fleet_addr = addr
+                    self._handle(uav, message, received)
+
+    def _handle(self, uav: TwinUAV, message, received: float) -> None:
+        kind = message.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            self._telemetry(uav, message, received)
+        elif kind == "HEARTBEAT":
+            status = MAV_STATE_TO_STATUS.get(message.system_status)
+            if status is not None and status != uav.status:
+                uav.status = status
+                self.events.log("status", uav=uav.index, status=status)
+        elif kind == "TIMESYNC" and message.tc1 != 0:
+            rtt = received - message.ts1 * 1e-9
+            if 0 <= rtt < 5.0:
+                uav.timesync.append((rtt, message.tc1 * 1e-9 - (message.ts1 * 1e-9 + rtt / 2)))
+                uav.offset = min(uav.timesync)[1]
+                uav.offset_source = "timesync"
+
+    def _telemetry(self, uav: TwinUAV, message, received: float) -> None:
+        stamp = message.time_boot_ms
+        if uav.newest_stamp_ms is not None and stamp < uav.newest_stamp_ms - CLOCK_RESET_S * 1e3:
+            self.events.log("fleet_clock_reset", uav=uav.index, stamp_ms=stamp,
+                            newest_ms=uav.newest_stamp_ms)
+            uav.track.reset()
+            uav.timesync.clear()
+            uav.offset, uav.offset_source, uav.newest_stamp_ms = None, "none", None
+        if uav.newest_stamp_ms is not None and stamp <= uav.newest_stamp_ms:
+            self.events.log("out_of_order_sample", uav=uav.index, stamp_ms=stamp,
+                            newest_ms=uav.newest_stamp_ms)
+            return
+        uav.newest_stamp_ms = stamp
+        fleet_time = stamp * 1e-3
+        if uav.offset_source != "timesync":  # zero latency assumed until TIMESYNC answers
+            bound = fleet_time - received
+            uav.offset = bound if uav.offset is None else max(uav.offset, bound)
+            uav.offset_source = "receipt"
+        sample_time = fleet_time - uav.offset
+        values = [message.x, message.y, message.z, message.vx, message.vy, message.vz]
+        if not all(math.isfinite(v) for v in values):
+            self.events.log("malformed_packet", uav=uav.index, reason="non-finite telemetry")
+            return
+        pos = self.scale.ned_to_task(np.array(values[:3]))
+        vel = self.scale.ned_vel_to_task(np.array(values[3:]))
+        uav.down_m = message.z
+        innovation = uav.track.update(sample_time, pos, vel)
+        if innovation is None:  # older than the state: the offset moved under it
+            self.events.log("out_of_order_sample", uav=uav.index, stamp_ms=stamp,
+                            newest_ms=uav.newest_stamp_ms)
+            return
+        uav.samples += 1
+        uav.ever_heard = True
+        uav.innovations.append(innovation)
+        if innovation > self.cfg.desync_innovation:
+            uav.desync_run += 1
+            if uav.desync_run >= self.cfg.desync_samples and not uav.desync:
+                uav.desync = True
+                self.events.log("desync", uav=uav.index, innovation=round(innovation, 4))
+        else:
+            uav.desync_run = 0
+            if uav.desync:
+                uav.desync = False
+                self.events.log("resynced", uav=uav.index)
+
+    # ------------------------------------------------------------------ control step
+    def _mirror_state(self, now: float) -> TensorDict:
+        start_pos = self.layout["agents", "pos"][0]
+        speed = self.task.start_speed_fraction * self.task.v_max
+        pos, vel = [], []
+        for uav in self.uavs:
+            if uav.track.time is None:  # never heard: the layout's start state
+                pos.append(start_pos[uav.index].double().numpy())
+                vel.append(speed * np.array([math.cos(uav.heading), math.sin(uav.heading)]))
+            elif uav.stale:  # the fleet holds it: last estimate, at rest
+                pos.append(uav.track.x[:2].copy())
+                vel.append(np.zeros(2))
+            else:
+                x, _ = uav.track.predict(now)
+                pos.append(x[:2])
+                vel.append(x[2:])
+        td = self.layout.clone()
+        td.set(("agents", "pos"), torch.as_tensor(np.stack(pos), dtype=torch.float32)[None])
+        td.set(("agents", "vel"), torch.as_tensor(np.stack(vel), dtype=torch.float32)[None])
+        td.set(("agents", "heading"), torch.tensor([[u.heading for u in self.uavs]]))
+        td.set(("agents", "status"), torch.tensor([[u.status for u in self.uavs]]))
+        return td
+
+    def _with_history(self, obs: TensorDict) -> TensorDict:
+        """The neighbour window `[1, N, L, 5 K_obs]`, oldest first, zeros before the first step
+        (what `envs.history.with_neighbour_history` gives a trained actor)."""
+        self.history.append(obs.get(NEIGHBOUR_OBS))
+        frames = list(self.history)
+        length = self.history.maxlen
+        pad = [torch.zeros_like(frames[0])] * (length - len(frames))
+        obs.set(NEIGHBOUR_HISTORY, torch.stack(pad + frames, dim=-2))
+        return obs
+
+    @torch.no_grad()
+    def control_step(self) -> dict[str, Any]:
+        now = self.now()
+        for uav in self.uavs:
+            age = math.inf if uav.track.time is None else now - uav.track.time
+            stale = age > self.cfg.stale_after_s
+            if stale and not uav.stale and uav.ever_heard:
+                self.events.log("stale", uav=uav.index, age_s=round(age, 3))
+            elif not stale and uav.stale:
+                self.events.log("recovered" if uav.acquired else "acquired", uav=uav.index,
+                                age_s=round(age, 3))
+                uav.acquired = True
+            uav.stale = stale
+            if uav.predicted_pos is not None and not stale:
+                x, _ = uav.track.predict(now)
+                uav.model_errors.append(float(np.linalg.norm(x[:2] - uav.predicted_pos)))
+            uav.predicted_pos = None
+        state = self._mirror_state(now)
+        obs = self.mirror.reset(state, set_state=True, set_motion=True)
+        tick = {"t": round(now, 3),
+                "age_s": [None if u.track.time is None else round(now - u.track.time, 3)
+                          for u in self.uavs],
+                "stale": [u.stale for u in self.uavs],
+                "innovation": [u.track.last_innovation for u in self.uavs],
+                "status": [u.status for u in self.uavs], "commanded": [],
+                "pos": state.get(("agents", "pos"))[0].tolist(),
+                "vel": state.get(("agents", "vel"))[0].tolist()}
+        if self.policy is None:
+            self.ticks.append(tick)
+            return tick
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.policy.module(self._with_history(obs.clone())).get(("agents", "action"))
+        task = self.task
+        heading = obs.get(("agents", "heading"))
+        if task.action_mode == "heading":
+            vel, new_heading = dyn.heading_mode_velocity(action, heading, task.v_min, task.v_max,
+                                                         task.theta_max)
+        else:
+            vel, new_heading = dyn.force_mode_velocity(action, obs.get(("agents", "vel")),
+                                                       heading, task.max_accel, task.v_min,
+                                                       task.v_max, task.dt)
+        tick["command"] = vel[0].tolist()
+        predicted = self.mirror.step(obs.set(("agents", "action"), action))
+        predicted_pos = predicted.get(("next", "agents", "pos"))[0].double().numpy()
+        for uav in self.uavs:
+            if uav.stale or uav.status != dyn.FLYING or uav.fleet_addr is None:
+                continue
+            vel_ned = self.scale.task_vel_to_ned(vel[0, uav.index].double().numpy())
+            if uav.down_m is not None:
+                vel_ned[2] = self.cfg.altitude_gain * (-self.scale.altitude_m - uav.down_m)
+            self._send(uav, self.encoder.velocity_setpoint(int(now * 1e3) + 1, uav.system_id,
+                                                           vel_ned))
+            uav.heading = float(new_heading[0, uav.index])
+            uav.commands += 1
+            uav.max_command_age_s = max(uav.max_command_age_s, now - uav.track.time)
+            uav.predicted_pos = predicted_pos[uav.index]
+            tick["commanded"].append(uav.index)
+        self.ticks.append(tick)
+        return tick
+
+    def _send(self, uav: TwinUAV, data: bytes) -> None:
+        try:
+            uav.sock.sendto(data, uav.fleet_addr)
+        except OSError as error:
+            self.events.log("socket_error", uav=uav.index, error=str(error))
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        step_s = self.scale.to_seconds(self.task.dt)
+        self.events.log("started", ports=self.ports, mode=cfg.mode, policy=cfg.policy,
+                        layout_seed=cfg.layout_seed)
+        next_tick, next_heartbeat, next_timesync = step_s, 0.0, 0.0
+        done_since = None
+        while not self.stop_requested and self.now() < cfg.duration_s:
+            self._receive(timeout=max(0.0, next_tick - self.now()))
+            now = self.now()
+            if now >= next_heartbeat:
+                next_heartbeat += 1.0 / cfg.heartbeat_rate_hz
+                for uav in self.uavs:
+                    if uav.fleet_addr is not None:
+                        self._send(uav, self.encoder.twin_heartbeat())
+            if now >= next_timesync:
+                next_timesync += 1.0 / cfg.timesync_rate_hz
+                for uav in self.uavs:
+                    if uav.fleet_addr is not None:
+                        self._send(uav, self.encoder.timesync(0, int(self.now() * 1e9)))
+            if now >= next_tick:
+                next_tick = max(next_tick + step_s, now)
+                self.control_step()
+            if all(u.ever_heard and u.status != dyn.FLYING for u in self.uavs):
+                done_since = now if done_since is None else done_since
+                if now - done_since >= cfg.done_linger_s:
+                    break
+        return self.finish()
+
+    def summary(self) -> dict[str, Any]:
+        def stats(values):
+            values = [v for v in values if math.isfinite(v)]
+            return {"mean": float(np.mean(values)) if values else None,
+                    "max": float(np.max(values)) if values else None, "count": len(values)}
+
+        return {"mode": self.cfg.mode, "policy": self.cfg.policy, "run_s": self.now(),
+                "ticks": len(self.ticks), "events": dict(self.events.counts),
+                "uavs": [{"samples": u.samples, "commands": u.commands,
+                          "max_command_age_s": u.max_command_age_s,
+                          "innovation": stats(u.innovations),
+                          "model_error": stats(u.model_errors), "status": u.status,
+                          "clock_offset_source": u.offset_source} for u in self.uavs]}
+
+    def finish(self) -> dict[str, Any]:
+        summary = self.summary()
+        if self.out is not None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "summary.json").write_text(json.dumps(
+                {**summary, "config": asdict(self.cfg)}, indent=1, default=str))
+            with open(self.out / "ticks.jsonl", "w") as f:
+                for tick in self.ticks:
+                    f.write(json.dumps(tick, default=str) + "\n")
+        self.events.log("finished", ticks=len(self.ticks), events=dict(self.events.counts))
+        for uav in self.uavs:
+            self.selector.unregister(uav.sock)
+            uav.sock.close()
+        self.selector.close()
+        self.events.close()
+        return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="flock-twin", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=None, help="YAML file, e.g. conf/twin/twin.yaml")
+    parser.add_argument("overrides", nargs="*", help="key=value, e.g. policy=apf_tight")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = load_config(TwinConfig, args.config, args.overrides)
+    server = TwinServer(cfg)
+
+    def stop(*_):
+        server.stop_requested = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    print(json.dumps({"twin_ports": server.ports}), flush=True)
+    summary = server.run()
+    print(json.dumps({"ticks": summary["ticks"], "events": summary["events"]}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,156 @@
+"""The twin server: estimator, mirror and central control, driven by scripted UAV sockets."""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from flock_torchrl import dynamics as dyn
+from flock_torchrl.envs import FlockingEnv
+from flock_torchrl.rollout import layouts_td
+from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
+from flock_torchrl.twin.protocol import UAV_COMPONENT, Encoder, decode_datagram
+from flock_torchrl.twin.scale import TwinConfigError, TwinScale
+from flock_torchrl.twin.server import TwinConfig, TwinServer
+
+PAUSE = (0.8, 1.6)  # UAV 1 sends no telemetry in this window (seconds of the script)
+
+
+def test_mirror_reset_takes_a_mid_flight_state():
+    env = FlockingEnv(num_envs=1, n_agents=3, n_obstacles=1, seed=0)
+    td = layouts_td(env.task, 1, 0)
+    td.set(("agents", "vel"), torch.tensor([[[0.1, 0.0], [0.0, 0.2], [0.0, 0.0]]]))
+    td.set(("agents", "heading"), torch.tensor([[0.0, 1.5, -1.0]]))
+    td.set(("agents", "status"), torch.tensor([[dyn.FLYING, dyn.FLYING, dyn.ARRIVED]]))
+    env._allow_done_after_reset = True
+    out = env.reset(td.clone(), set_state=True, set_motion=True)
+    assert torch.equal(out["agents", "vel"], td["agents", "vel"])
+    assert torch.equal(out["agents", "heading"], td["agents", "heading"])
+    assert out["agents", "status"].tolist() == [[0, 0, 1]]
+    fresh = env.reset(td.clone(), set_state=True)  # without set_motion: the start state
+    assert fresh["agents", "status"].tolist() == [[0, 0, 0]]
+    assert torch.allclose(fresh["agents", "vel"].norm(dim=-1), torch.full((1, 3), 0.15))
+
+
+def test_kalman_track_predicts_across_a_gap_and_rejects_old_samples():
+    track = KalmanTrack(EstimatorConfig())
+    vel = np.array([0.3, -0.1])
+    for k in range(10):
+        t = 0.05 * k
+        assert track.update(t, np.array([0.1, 0.2]) + vel * t, vel) == pytest.approx(0, abs=1e-6)
+    x, p = track.predict(0.45 + 0.5)  # half a second without samples
+    assert np.allclose(x[:2], np.array([0.1, 0.2]) + vel * 0.95, atol=1e-6)
+    assert p[0, 0] > track.p[0, 0]  # uncertainty grows over the gap
+    assert track.update(0.3, np.zeros(2), np.zeros(2)) is None
+
+
+@pytest.fixture(scope="module")
+def scripted_fleet():
+    """A 2-UAV twin (central, apf_spread) fed by scripted UAV sockets for 2.4 s."""
+    cfg = TwinConfig(n_agents=2, n_obstacles=1, base_port=0, duration_s=2.4, stale_after_s=0.3)
+    server = TwinServer(cfg)
+    runner = threading.Thread(target=server.run)
+    layout = layouts_td(server.task, 1, cfg.layout_seed)
+    scale = TwinScale()
+    start = layout["agents", "pos"][0].double().numpy()
+    towards = layout["target_pos"][0].double().numpy() - start.mean(0)
+    vel = 0.15 * towards / np.linalg.norm(towards)
+    socks, encoders = [], []
+    for i in range(2):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        socks.append(sock)
+        encoders.append(Encoder(i + 1, UAV_COMPONENT))
+    twin_addrs = [("127.0.0.1", p) for p in server.ports]
+    commands = {0: [], 1: []}
+    runner.start()
+    t0 = time.monotonic()
+    sent_faults = False
+    while runner.is_alive():
+        now = time.monotonic() - t0
+        for i in range(2):
+            if i == 1 and PAUSE[0] <= now < PAUSE[1]:
+                continue
+            pos = scale.task_to_ned(start[i] + vel * now)
+            packet = encoders[i].local_position(int(now * 1000), pos, scale.task_vel_to_ned(vel))
+            if now < 0.1 or int(now * 20) % 20 == 0:
+                packet += encoders[i].uav_heartbeat(dyn.FLYING, False)
+            socks[i].sendto(packet, twin_addrs[i])
+        if not sent_faults and now > 0.4:
+            sent_faults = True
+            socks[0].sendto(b"\xfd\x09garbage", twin_addrs[0])
+            socks[0].sendto(encoders[0].local_position(10, [1, 2, 3], [0, 0, 0])[:15], twin_addrs[0])
+            socks[0].sendto(encoders[0].local_position(int(now * 1000) - 200, [0, 0, 0],
+                                                       [0, 0, 0]), twin_addrs[0])
+            socks[0].sendto(Encoder(77, 1).uav_heartbeat(dyn.FLYING, False), twin_addrs[0])
+        for i, sock in enumerate(socks):
+            while True:
+                try:
+                    data, _ = sock.recvfrom(4096)
+                except BlockingIOError:
+                    break
+                messages, _ = decode_datagram(data)
+                commands[i] += [(now, m) for m in messages
+                                if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        time.sleep(0.05)
+    runner.join()
+    for sock in socks:
+        sock.close()
+    return {"server": server, "commands": commands, "summary": server.summary()}
+
+
+def test_every_fresh_uav_gets_a_velocity_setpoint_each_step(scripted_fleet):
+    commands = scripted_fleet["commands"][0]
+    assert len(commands) >= 30  # 20 per second over ~2 s of fresh telemetry
+    for _, m in commands:
+        assert m.target_system == 1
+        speed = math.hypot(m.vx, m.vy)
+        assert speed <= 0.3 * TwinScale().speed_per_unit + 1e-6
+
+
+def test_a_uav_that_stops_reporting_goes_stale_gets_no_setpoint_and_recovers(scripted_fleet):
+    events = scripted_fleet["summary"]["events"]
+    assert events["stale"] == 1 and events["recovered"] == 1
+    times = np.array([t for t, _ in scripted_fleet["commands"][1]])
+    stale_from = PAUSE[0] + 0.3 + 0.1  # stale limit plus a control step and some slack
+    assert not ((times > stale_from) & (times < PAUSE[1])).any()
+    assert (times > PAUSE[1]).any()
+    for tick in scripted_fleet["server"].ticks:
+        assert not any(tick["stale"][i] for i in tick["commanded"])
+    for uav in scripted_fleet["summary"]["uavs"]:
+        assert uav["max_command_age_s"] <= 0.3
+
+
+def test_bad_packets_are_logged_and_ignored(scripted_fleet):
+    events = scripted_fleet["summary"]["events"]
+    assert events["malformed_packet"] >= 2
+    assert events["out_of_order_sample"] >= 1
+    assert events["foreign_system"] == 1
+    innovation = scripted_fleet["summary"]["uavs"][0]["innovation"]
+    assert innovation["max"] < 0.01  # the stale zero-position sample never reached the filter
+
+
+def test_estimate_follows_the_reported_motion(scripted_fleet):
+    server = scripted_fleet["server"]
+    assert server.uavs[0].track.time is not None
+    assert np.linalg.norm(server.uavs[0].track.x[2:]) == pytest.approx(0.15, abs=0.01)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("mode=onboard", "mode='onboard'"),
+    ("stale_after_s=0", "stale_after_s=0"),
+    ("system_id=1", "system_id=1"),
+    ("estimator.accel_std=-1", "accel_std=-1"),
+    ("ports=[1, 2]", r"ports=\[1, 2\]"),
+])
+def test_bad_twin_settings_are_rejected_by_name(override, message):
+    with pytest.raises(TwinConfigError, match=message):
+        load_config(TwinConfig, None, [override])
