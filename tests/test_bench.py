@@ -93,3 +93,21 @@ def test_bench_train_smoke(tmp_path, capsys):
     # the BCDDPG actor has its sub-actors and LSTM, the DDPG actor one MLP
     assert len(loaded["breakdown"]["bcddpg"]["actor_modules_s"]) > len(
         loaded["breakdown"]["ddpg"]["actor_modules_s"])
+
+
+def test_bench_algos_times_every_algorithm_against_ddpg(tmp_path, capsys):
+    path = tmp_path / "algos.json"
+    argv = ["algos", *TINY_TRAIN[1:-4]]  # without the breakdown options
+    bench.run(argv + ["--json", str(path)])
+    printed = capsys.readouterr().out
+    assert "flock-bench algos" in printed and "vs ddpg" in printed
+    fig = json.loads(path.read_text())["figures"]
+    for algo in ("bcddpg", "ddpg", "td3", "maddpg"):
+        assert fig[algo]["updates_per_s"] > 0 and fig[algo]["collect_frames_per_s"] > 0
+        assert fig[algo]["relative_to_ddpg"]["updates_per_s"] > 0
+    assert fig["ddpg"]["relative_to_ddpg"]["updates_per_s"] == 1.0
+
+
+def test_bench_algos_rejects_an_unknown_algorithm():
+    with pytest.raises(SystemExit):
+        bench.run(["algos", "--algos", "bcddpg,sac"])

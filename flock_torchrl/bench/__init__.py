@@ -6,6 +6,8 @@ Subcommands:
     train   BCDDPG against DDPG as `flock-train` builds them: collection frames/s (Collector
             with the exploration policy) and optimizer updates/s on replay samples, plus a
             breakdown of one update (`bench/train.py`).
+    algos   the same timers for every algorithm of conf/algo (bcddpg, ddpg, td3, maddpg), each
+            also relative to DDPG measured in the same run (`bench/train.py`).
 
 Every figure is the median of `--repeats` timed repeats after a warm-up; the compared subjects
 are timed interleaved (A, B, A, B, ...) so that load from other processes hits both alike.
@@ -14,6 +16,7 @@ are timed interleaved (A, B, A, B, ...) so that load from other processes hits b
 Examples:
     flock-bench env --threads 1 --json bench_env.json
     flock-bench train --threads 1 --json bench_train.json
+    flock-bench algos --threads 1 --json bench_algos.json
 """
 
 from __future__ import annotations

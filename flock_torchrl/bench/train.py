@@ -34,7 +34,9 @@ from flock_torchrl.bench.common import (clock, cpu_over_wall, fmt_rate, format_l
                                         header, interleaved, loadavg, print_table, since,
                                         spread, write_json)
 
-ALGOS = ("bcddpg", "ddpg")
+ALGOS = ("bcddpg", "ddpg")  # flock-bench train
+ALL_ALGOS = ("bcddpg", "ddpg", "td3", "maddpg")  # flock-bench algos
+PEER = "ddpg"  # every algorithm's figures are also given relative to this one
 PHASES = ("collect", "store", "sample", "update")
 TARGET_RATIO = 0.4  # project target: BCDDPG update >= 0.4x the speed of the DDPG update
 
@@ -236,44 +238,56 @@ def figures(subjects: dict[str, Subject], times: dict, args) -> dict:
             "loop_frames_per_s": fpb / (per_batch + upb * per_update),
             "cpu_over_wall": cpu_over_wall(times, [f"{p}/{name}" for p in PHASES]),
             "last_losses": s.last_losses}
-    a, b = (out[n] for n in ALGOS)
-    out["ratio_bcddpg_over_ddpg"] = {
-        k: a[k] / b[k] for k in ("collect_frames_per_s", "updates_per_s",
-                                 "sample_and_update_per_s", "loop_frames_per_s")}
+    rates = ("collect_frames_per_s", "updates_per_s", "sample_and_update_per_s",
+             "loop_frames_per_s")
+    if PEER in subjects:
+        for name in subjects:
+            out[name]["relative_to_" + PEER] = {k: out[name][k] / out[PEER][k] for k in rates}
+        if "bcddpg" in subjects:
+            out["ratio_bcddpg_over_ddpg"] = out["bcddpg"]["relative_to_" + PEER]
     return out
 
 
 def print_figures(fig: dict, args, out=None) -> None:
     out = out or sys.stdout
-    ratio = fig["ratio_bcddpg_over_ddpg"]
+    algos = args.algos
+    ratio = fig.get("ratio_bcddpg_over_ddpg")
+    peer = PEER if PEER in algos else None
+
+    def rel(name, key):
+        return f"{fig[name]['relative_to_' + peer][key]:.2f}x" if peer else "-"
     print(f"\n== collection: Collector(exploration policy) on with_neighbour_history(FlockingEnv),"
           f" {args.collect_batches} batches per repeat ==", file=out)
     lines = [[n, str(fig[n]["frames_per_batch"]),
               f"{1e3 * fig[n]['median_s']['collect'] / args.collect_batches:.1f}",
               fmt_rate(fig[n]["collect_frames_per_s"]),
               fmt_rate(fig[n]["collect_agent_frames_per_s"]),
-              f"{fig[n]['store_ms_per_batch']:.1f}", f"{fig[n]['spread']['collect']:.0%}"]
-             for n in ALGOS]
+              f"{fig[n]['store_ms_per_batch']:.1f}", f"{fig[n]['spread']['collect']:.0%}",
+              rel(n, "collect_frames_per_s")]
+             for n in algos]
     print_table(["algo", "frames/batch", "ms/batch", "frames/s", "agent-frames/s",
-                 "store ms/batch", "spread"], lines, out, left=1)
-    print(f"BCDDPG/DDPG collection frames/s: {ratio['collect_frames_per_s']:.2f}x", file=out)
+                 "store ms/batch", "spread", f"vs {peer}"], lines, out, left=1)
+    if ratio:
+        print(f"BCDDPG/DDPG collection frames/s: {ratio['collect_frames_per_s']:.2f}x", file=out)
     print(f"\n== updates: algorithm.update on replay samples of {args.batch_size} agent "
           f"transitions, {args.updates} per repeat ==", file=out)
     lines = [[n, f"{fig[n]['sample_ms']:.2f}", f"{fig[n]['update_ms']:.2f}",
               fmt_rate(fig[n]["updates_per_s"]), fmt_rate(fig[n]["sample_and_update_per_s"]),
-              f"{fig[n]['spread']['update']:.0%}", f"{fig[n]['cpu_over_wall']:.2f}"]
-             for n in ALGOS]
+              f"{fig[n]['spread']['update']:.0%}", f"{fig[n]['cpu_over_wall']:.2f}",
+              rel(n, "updates_per_s")]
+             for n in algos]
     print_table(["algo", "sample ms", "update ms", "updates/s", "(sample+update)/s",
-                 "spread", "cpu/wall"], lines, out, left=1)
-    verdict = "meets" if ratio["updates_per_s"] >= TARGET_RATIO else "MISSES"
-    print(f"BCDDPG/DDPG updates/s: {ratio['updates_per_s']:.2f}x ({verdict} the >= "
-          f"{TARGET_RATIO}x target); with sampling: {ratio['sample_and_update_per_s']:.2f}x",
-          file=out)
-    upb = fig[ALGOS[0]]["loop_updates_per_batch"]
+                 "spread", "cpu/wall", f"vs {peer}"], lines, out, left=1)
+    if ratio:
+        verdict = "meets" if ratio["updates_per_s"] >= TARGET_RATIO else "MISSES"
+        print(f"BCDDPG/DDPG updates/s: {ratio['updates_per_s']:.2f}x ({verdict} the >= "
+              f"{TARGET_RATIO}x target); with sampling: "
+              f"{ratio['sample_and_update_per_s']:.2f}x", file=out)
+    upb = fig[algos[0]]["loop_updates_per_batch"]
     print(f"\nestimated training-loop frames/s (collect + store + {upb} x (sample + update) per "
           f"batch, no evaluation): " + ", ".join(
-              f"{n} {fmt_rate(fig[n]['loop_frames_per_s'])}" for n in ALGOS)
-          + f" ({ratio['loop_frames_per_s']:.2f}x)", file=out)
+              f"{n} {fmt_rate(fig[n]['loop_frames_per_s'])} ({rel(n, 'loop_frames_per_s')})"
+              for n in algos), file=out)
 
 
 def print_breakdown(name: str, br: dict, out=None) -> None:
@@ -301,13 +315,13 @@ def run_train(args) -> dict:
     head = header(args.threads)
     head["git"] = git_state()
     v = head["versions"]
-    print(f"flock-bench train | cpu: {head['cpu']} ({head['logical_cpus']} logical) | "
+    print(f"flock-bench {args.command} | cpu: {head['cpu']} ({head['logical_cpus']} logical) | "
           f"threads: {torch.get_num_threads()} | torch {v['torch']} torchrl {v['torchrl']} "
           f"tensordict {v['tensordict']} | load avg {format_load(head['loadavg_1_5_15'])} | git "
           f"{(head['git']['commit'] or '?')[:10]}{' (dirty)' if head['git']['dirty'] else ''}")
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="flock-bench-train-") as root:
-        subjects = {name: Subject(name, args, Path(root)) for name in ALGOS}
+        subjects = {name: Subject(name, args, Path(root)) for name in args.algos}
         try:
             result = _measure(subjects, args, head)
         finally:
@@ -344,7 +358,7 @@ def _measure(subjects: dict[str, Subject], args, head: dict) -> dict:
                 "update": s.update}[phase]
     times = interleaved(fns, args.repeats)
     fig = figures(subjects, times, args)
-    result = {"command": "flock-bench train " + " ".join(args.argv), "header": head,
+    result = {"command": f"flock-bench {args.command} " + " ".join(args.argv), "header": head,
               "config": {name: s.cfg.to_dict() for name, s in subjects.items()},
               "bench": {k: getattr(args, k) for k in
                         ("repeats", "collect_batches", "updates", "prefill_frames",
@@ -355,18 +369,45 @@ def _measure(subjects: dict[str, Subject], args, head: dict) -> dict:
     print_figures(fig, args)
     if args.breakdown_updates > 0:
         result["breakdown"] = {}
+        from flock_torchrl.algorithms.ddpg import DDPG
+
         for name, s in subjects.items():
+            if type(s.algorithm).update is not DDPG.update:
+                continue  # the breakdown re-enacts DDPG.update step by step
             br = update_breakdown(s, args.breakdown_updates, args.profile_top)
             result["breakdown"][name] = br
             print_breakdown(name, br)
     return result
 
 
+def _algo_list(text: str) -> list[str]:
+    from flock_torchrl import CONF_DIR
+
+    algos = [a for a in text.split(",") if a]
+    unknown = [a for a in algos if not (Path(CONF_DIR) / "algo" / f"{a}.yaml").exists()]
+    if unknown or not algos:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"--algos={text!r}: no conf/algo/<name>.yaml for "
+                                         f"{unknown or text!r}")
+    return algos
+
+
 def add_parser(sub) -> None:
-    """The `train` subcommand of the `flock-bench` parser."""
-    p = sub.add_parser("train", help="BCDDPG vs DDPG: collection frames/s and optimizer "
-                                     "updates/s, breakdown of one update",
-                       description=__doc__.split("\n\n")[0])
+    """The `train` and `algos` subcommands of the `flock-bench` parser."""
+    train = sub.add_parser("train", help="BCDDPG vs DDPG: collection frames/s and optimizer "
+                                         "updates/s, breakdown of one update",
+                           description=__doc__.split("\n\n")[0])
+    _add_arguments(train, ALGOS, breakdown_updates=10)
+    algos = sub.add_parser("algos", help="every algorithm of conf/algo: collection frames/s and "
+                                         "optimizer updates/s, relative to DDPG",
+                           description="flock-bench train over every algorithm, no breakdown")
+    _add_arguments(algos, ALL_ALGOS, breakdown_updates=0)
+
+
+def _add_arguments(p, algos: tuple[str, ...], breakdown_updates: int) -> None:
+    p.add_argument("--algos", type=_algo_list, default=list(algos),
+                   help=f"comma-separated conf/algo names (default {','.join(algos)})")
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per figure (median)")
     p.add_argument("--num-envs", type=int, default=64, help="env.num_envs B (default 64)")
@@ -381,7 +422,7 @@ def add_parser(sub) -> None:
     p.add_argument("--prefill-frames", type=int, default=8192,
                    help="frames collected into the buffer before timing (default 8192)")
     p.add_argument("--warmup-updates", type=int, default=3, help="untimed updates first")
-    p.add_argument("--breakdown-updates", type=int, default=10,
+    p.add_argument("--breakdown-updates", type=int, default=breakdown_updates,
                    help="updates in the per-component breakdown (0: no breakdown)")
     p.add_argument("--profile-top", type=int, default=10,
                    help="operators listed from the profiler (default 10)")
