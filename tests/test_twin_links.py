@@ -161,3 +161,23 @@ def test_impairment_is_seeded():
 def test_bad_link_settings_are_rejected_by_name(kwargs, message):
     with pytest.raises(TwinConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         LinkConfig(**kwargs)
+
+
+def test_corrupted_and_truncated_datagrams_are_delivered_damaged(bench_factory):
+    bench = bench_factory(uplink=LinkConfig(corrupt=0.2, truncate=0.2))
+    payload = bytes(range(64))
+    for _ in range(200):
+        bench.fleet.sendto(payload, bench.relay_addr)
+        time.sleep(0.0005)
+    bench.twin.settimeout(0.3)
+    got = []
+    while True:
+        try:
+            got.append(bench.twin.recvfrom(2048)[0])
+        except socket.timeout:
+            break
+    assert len(got) == 200
+    flipped = sum(len(d) == 64 and d != payload for d in got)
+    cut = sum(len(d) < 64 for d in got)
+    assert abs(flipped - 40) < 20 and abs(cut - 32) < 18  # 0.2 and 0.8 * 0.2 of 200
+    assert all(bin(a ^ b).count("1") <= 1 for d in got if len(d) == 64 for a, b in zip(d, payload))

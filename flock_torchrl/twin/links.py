@@ -14,7 +14,9 @@ index and the direction), so runs repeat. Per datagram, in order:
 3. Gilbert-Elliott state: good -> bad with `burst_enter`, bad -> good with `burst_exit`, one
    transition per datagram; dropped with `burst_loss` in the bad state, with `loss` in the good;
 4. delay: `latency_s` plus uniform in `[0, jitter_s]`, plus `reorder_delay_s` with probability
-   `reorder` (which makes it arrive after later datagrams).
+   `reorder` (which makes it arrive after later datagrams);
+5. damage: one random bit flipped with probability `corrupt`, else cut to a random shorter
+   length with probability `truncate`.
 
 Stationary loss without windows: (r loss + p burst_loss) / (p + r), p = burst_enter,
 r = burst_exit (`LinkConfig.expected_loss`).
@@ -62,6 +64,8 @@ class LinkConfig:
     burst_loss: float = 1.0  # loss probability in the bad state
     reorder: float = 0.0  # probability a datagram is held back by reorder_delay_s
     reorder_delay_s: float = 0.0
+    corrupt: float = 0.0  # probability a delivered datagram gets one random byte flipped
+    truncate: float = 0.0  # probability a delivered datagram is cut to a random shorter length
     outages: list[list[float]] = field(default_factory=list)  # [start_s, end_s): drop all
     loss_windows: list[list[float]] = field(default_factory=list)  # [start_s, end_s, p]
 
@@ -71,7 +75,7 @@ class LinkConfig:
     def validate(self, prefix: str = "link") -> None:
         for name in ("latency_s", "jitter_s", "reorder_delay_s"):
             _non_negative(f"{prefix}.{name}", getattr(self, name))
-        for name in ("loss", "burst_enter", "burst_loss", "reorder"):
+        for name in ("loss", "burst_enter", "burst_loss", "reorder", "corrupt", "truncate"):
             _probability(f"{prefix}.{name}", getattr(self, name))
         _probability(f"{prefix}.burst_exit", self.burst_exit)
         require(self.burst_enter == 0 or self.burst_exit > 0,
@@ -134,6 +138,18 @@ class Impairment:
             delay += cfg.reorder_delay_s
         return delay
 
+    def mutate(self, data: bytes) -> tuple[bytes, str | None]:
+        """The datagram as delivered: maybe one byte flipped (`"corrupted"`) or cut short
+        (`"truncated"`)."""
+        cfg = self.cfg
+        if cfg.corrupt > 0 and self.rng.random() < cfg.corrupt and data:
+            buf = bytearray(data)
+            buf[int(self.rng.integers(len(buf)))] ^= 1 << int(self.rng.integers(8))
+            return bytes(buf), "corrupted"
+        if cfg.truncate > 0 and self.rng.random() < cfg.truncate and len(data) > 1:
+            return data[:int(self.rng.integers(1, len(data)))], "truncated"
+        return data, None
+
 
 @dataclass
 class LinksConfig:
@@ -147,6 +163,7 @@ class LinksConfig:
     downlink: LinkConfig = field(default_factory=LinkConfig)  # twin -> fleet (commands)
     seed: int = 0
     events_path: str | None = None  # JSON-lines event log (None: logging only)
+    clock_from_first_datagram: bool = False  # window times count from the fleet's first datagram
 
     def __post_init__(self) -> None:
         require(isinstance(self.n_agents, int) and self.n_agents >= 1,
@@ -170,11 +187,13 @@ class DirectionStats:
         self.received = 0
         self.delivered = 0
         self.dropped: dict[str, int] = {"outage": 0, "window": 0, "burst": 0, "loss": 0}
+        self.mutated: dict[str, int] = {"corrupted": 0, "truncated": 0}
         self.delays: list[float] = []  # measured: send time - arrival time
 
     def summary(self) -> dict[str, Any]:
         delays = np.asarray(self.delays) if self.delays else np.zeros(1)
         return {"received": self.received, "delivered": self.delivered, "dropped": dict(self.dropped),
+                "mutated": dict(self.mutated),
                 "loss_fraction": 1 - self.delivered / self.received if self.received else None,
                 "delay_mean_s": float(delays.mean()), "delay_min_s": float(delays.min()),
                 "delay_max_s": float(delays.max())}
@@ -197,6 +216,7 @@ class LinkRelays:
         self.stats = {(i, d): DirectionStats() for i in range(cfg.n_agents) for d in DIRECTIONS}
         self._queue: list[tuple[float, int, int, str, bytes, float]] = []
         self._order = 0
+        self._clock_started = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = socket.socketpair()
@@ -261,6 +281,10 @@ class LinkRelays:
                 return
             if direction == "uplink":
                 self.fleet_peers[uav] = addr
+                if self.cfg.clock_from_first_datagram and not self._clock_started:
+                    self._clock_started = True
+                    self.start_time = time.monotonic()
+                    self.events.log("clock_started", uav=uav)
             elif addr != self.twin_addrs[uav]:
                 self.events.log("foreign_datagram", uav=uav, sender=list(addr))
                 continue
@@ -271,6 +295,9 @@ class LinkRelays:
             if isinstance(decision, str):
                 stats.dropped[decision] += 1
                 continue
+            data, mutation = self.impairments[(uav, direction)].mutate(data)
+            if mutation is not None:
+                stats.mutated[mutation] += 1
             self._order += 1
             heapq.heappush(self._queue, (arrival + decision, self._order, uav, direction, data,
                                          arrival))

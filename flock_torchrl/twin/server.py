@@ -49,6 +49,7 @@ from flock_torchrl.twin.scale import TwinScale, finite_positive, require
 MODES = ("central", "monitor")
 MAX_DATAGRAM = 65535
 CLOCK_RESET_S = 2.0  # a sample this much older than the newest means the fleet restarted
+SUMMARY_EVERY_TICKS = 20  # summary.json is rewritten this often, and at the end
 TIMESYNC_KEEP = 5  # replies kept; the one with the smallest round trip sets the offset
 
 
@@ -73,7 +74,7 @@ class TwinConfig:
     altitude_gain: float = 1.0  # /s: vertical set-point per metre of altitude error
     duration_s: float = 60.0  # the twin stops after this long ...
     done_linger_s: float = 0.5  # ... or this long after every UAV reported arrived/collided
-    out_dir: str | None = None  # events.jsonl, ticks.jsonl, summary.json
+    out_dir: str | None = None  # events.jsonl, ticks.jsonl (as it goes), summary.json (each s)
     ready_file: str | None = None  # {"ports": [...]} written once the sockets are bound
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     scale: TwinScale = field(default_factory=TwinScale)
@@ -173,6 +174,10 @@ class TwinServer:
         self.encoder = Encoder(cfg.system_id, TWIN_COMPONENT)
         self.start = time.monotonic()
         self.ticks: list[dict[str, Any]] = []
+        self._ticks_file = None
+        if out is not None:  # written as the run goes, so a crashed twin leaves its record
+            out.mkdir(parents=True, exist_ok=True)
+            self._ticks_file = open(out / "ticks.jsonl", "w", buffering=1)
         self.stop_requested = False
         if cfg.ready_file:
             path = Path(cfg.ready_file)
@@ -334,8 +339,7 @@ class TwinServer:
                 "pos": state.get(("agents", "pos"))[0].tolist(),
                 "vel": state.get(("agents", "vel"))[0].tolist()}
         if self.policy is None:
-            self.ticks.append(tick)
-            return tick
+            return self._keep(tick)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             action = self.policy.module(self._with_history(obs.clone())).get(("agents", "action"))
         task = self.task
@@ -363,7 +367,12 @@ class TwinServer:
             uav.max_command_age_s = max(uav.max_command_age_s, now - uav.track.time)
             uav.predicted_pos = predicted_pos[uav.index]
             tick["commanded"].append(uav.index)
+        return self._keep(tick)
+
+    def _keep(self, tick: dict[str, Any]) -> dict[str, Any]:
         self.ticks.append(tick)
+        if self._ticks_file is not None:
+            self._ticks_file.write(json.dumps(tick, default=str) + "\n")
         return tick
 
     def _send(self, uav: TwinUAV, data: bytes) -> None:
@@ -396,6 +405,8 @@ class TwinServer:
             if now >= next_tick:
                 next_tick = max(next_tick + step_s, now)
                 self.control_step()
+                if len(self.ticks) % SUMMARY_EVERY_TICKS == 0:
+                    self._write_summary()
             if all(u.ever_heard and u.status != dyn.FLYING for u in self.uavs):
                 done_since = now if done_since is None else done_since
                 if now - done_since >= cfg.done_linger_s:
@@ -416,15 +427,19 @@ class TwinServer:
                           "model_error": stats(u.model_errors), "status": u.status,
                           "clock_offset_source": u.offset_source} for u in self.uavs]}
 
-    def finish(self) -> dict[str, Any]:
+    def _write_summary(self) -> dict[str, Any]:
         summary = self.summary()
         if self.out is not None:
-            self.out.mkdir(parents=True, exist_ok=True)
-            (self.out / "summary.json").write_text(json.dumps(
-                {**summary, "config": asdict(self.cfg)}, indent=1, default=str))
-            with open(self.out / "ticks.jsonl", "w") as f:
-                for tick in self.ticks:
-                    f.write(json.dumps(tick, default=str) + "\n")
+            tmp = self.out / "summary.json.tmp"
+            tmp.write_text(json.dumps({**summary, "config": asdict(self.cfg)}, indent=1,
+                                      default=str))
+            tmp.replace(self.out / "summary.json")
+        return summary
+
+    def finish(self) -> dict[str, Any]:
+        summary = self._write_summary()
+        if self._ticks_file is not None:
+            self._ticks_file.close()
         self.events.log("finished", ticks=len(self.ticks), events=dict(self.events.counts))
         for uav in self.uavs:
             self.selector.unregister(uav.sock)

@@ -1,0 +1,142 @@
+"""Faults over real UDP. One flight: a 30 % loss burst, a 5 s outage, reordering and jitter
+all along, corrupted and truncated datagrams, a UAV that stops reporting. Another: the twin
+killed and restarted mid-flight. Nothing may crash, every event is logged, and no UAV is ever
+commanded from stale state."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from flock_torchrl.twin.events import read_events
+from flock_torchrl.twin.harness import FlightConfig, run_flight
+from flock_torchrl.twin.links import LinkConfig
+
+LOSS_BURST = [0.2, 1.0, 0.3]  # [start_s, end_s, loss], seconds from the fleet's first datagram
+OUTAGE = [1.0, 6.0]
+N = 3  # fewer UAVs than the clean flight: fewer UAV-UAV collisions muddle the fault checks
+SILENT_UAV, SILENT_AFTER_S = 2, 6.5  # fleet clock
+RESTART_AT_S = 1.5
+STALE_AFTER_S = 0.3
+
+pytestmark = pytest.mark.slow  # two flights of 10-15 s and five process starts
+
+
+@pytest.fixture(scope="module")
+def faulty_flight(tmp_path_factory):
+    """Loss burst, outage, reordering, damage and a silent UAV on one flight."""
+    out = tmp_path_factory.mktemp("faults")
+    link = LinkConfig(latency_s=0.02, jitter_s=0.01, reorder=0.05, reorder_delay_s=0.08,
+                      corrupt=0.03, truncate=0.03, loss_windows=[LOSS_BURST], outages=[OUTAGE])
+    cfg = FlightConfig(n_agents=N, layout_seed=2, max_steps=200, uplink=link, downlink=link,
+                       fleet=[f"silent_uavs=[{SILENT_UAV}]", f"silent_after_s={SILENT_AFTER_S}"],
+                       twin=[f"stale_after_s={STALE_AFTER_S}", "duration_s=40"], timeout_s=100)
+    return out, run_flight(cfg, out)
+
+
+@pytest.fixture(scope="module")
+def restarted_flight(tmp_path_factory):
+    """The twin killed (SIGKILL) and started again on the same ports mid-flight."""
+    out = tmp_path_factory.mktemp("restart")
+    cfg = FlightConfig(n_agents=N, layout_seed=2, max_steps=300, restart_twin_at_s=RESTART_AT_S,
+                       twin=[f"stale_after_s={STALE_AFTER_S}", "duration_s=40"], timeout_s=100)
+    return out, run_flight(cfg, out)
+
+
+def _events(path, kind):
+    return [e for e in read_events(path) if e["kind"] == kind]
+
+
+def test_nothing_crashes(faulty_flight, restarted_flight):
+    for _, result in (faulty_flight, restarted_flight):
+        assert result["fleet_rc"] == 0 and result["twin_rc"] == 0
+        assert result["fleet"]["steps"] > 0 and result["twin"]["ticks"] > 0
+    assert restarted_flight[1]["twin_restarted_at_s"] is not None
+
+
+def test_the_links_applied_the_burst_and_the_outage(faulty_flight):
+    _, result = faulty_flight
+    for name, direction in result["links"].items():
+        assert direction["dropped"]["outage"] > 0, name
+        assert direction["dropped"]["window"] > 0, name
+
+
+def test_the_fleet_holds_through_the_outage_and_resumes(faulty_flight):
+    out, _ = faulty_flight
+    holds = _events(out / "fleet" / "events.jsonl", "failsafe_hold")
+    recovered = _events(out / "fleet" / "events.jsonl", "failsafe_recovered")
+    # a UAV that arrived or collided before its set-points timed out holds anyway, unlogged
+    done = {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "status")
+            if e["step"] * 0.05 < OUTAGE[0] + 0.6}
+    flying = set(range(N)) - done
+    assert len(flying) >= 2
+    in_outage = [e for e in holds if OUTAGE[0] < e["clock"] < OUTAGE[0] + 1.0]
+    assert {e["uav"] for e in in_outage} == flying
+    after = [e for e in recovered if OUTAGE[1] <= e["clock"] < OUTAGE[1] + 1.0]
+    assert {e["uav"] for e in after} == flying
+
+
+def test_the_twin_marks_uavs_stale_in_the_outage_and_recovers(faulty_flight):
+    out, _ = faulty_flight
+    stale = _events(out / "twin" / "events.jsonl", "stale")
+    recovered = _events(out / "twin" / "events.jsonl", "recovered")
+    assert {e["uav"] for e in stale} == set(range(N))
+    assert {e["uav"] for e in recovered} == set(range(N))  # the silent UAV only falls silent later
+
+
+def test_no_uav_is_ever_commanded_from_stale_state(faulty_flight, restarted_flight):
+    for out, name in ((faulty_flight[0], "twin"), (restarted_flight[0], "twin"),
+                      (restarted_flight[0], "twin_restarted")):
+        ticks = [json.loads(line) for line in (out / name / "ticks.jsonl").read_text().splitlines()]
+        assert ticks
+        for tick in ticks:
+            for uav in tick["commanded"]:
+                assert not tick["stale"][uav] and tick["age_s"][uav] <= STALE_AFTER_S
+        summary = json.loads((out / name / "summary.json").read_text())
+        assert all(u["max_command_age_s"] <= STALE_AFTER_S for u in summary["uavs"])
+
+
+def test_a_uav_that_stops_reporting_is_never_commanded_again(faulty_flight):
+    out, result = faulty_flight
+    ticks = [json.loads(line) for line in (out / "twin" / "ticks.jsonl").read_text().splitlines()]
+    assert ticks[-1]["stale"][SILENT_UAV]
+    changes = [e["kind"] for e in read_events(out / "twin" / "events.jsonl")
+               if e.get("uav") == SILENT_UAV and e["kind"] in ("stale", "recovered")]
+    assert changes[-1] == "stale" and changes.count("stale") >= 2  # the outage, then silence
+    holds = [e for e in _events(out / "fleet" / "events.jsonl", "failsafe_hold")
+             if e["uav"] == SILENT_UAV and e["clock"] > SILENT_AFTER_S]
+    collided_early = [e for e in _events(out / "fleet" / "events.jsonl", "status")
+                      if e["uav"] == SILENT_UAV and e["step"] * 0.05 < SILENT_AFTER_S + 1.0]
+    assert holds or collided_early
+    assert result["fleet"]["final_status"][SILENT_UAV] != 1  # held until the end: never arrived
+
+
+def test_the_restarted_twin_takes_over(restarted_flight):
+    out, result = restarted_flight
+    commanded = {i for i, u in enumerate(result["twin"]["uavs"]) if u["commands"] > 0}
+    taken_over = {e["uav"] for e in _events(out / "fleet" / "events.jsonl",
+                                            "setpoint_clock_reset")}
+    assert taken_over and taken_over <= commanded
+    held = {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "failsafe_hold")
+            if e["clock"] > RESTART_AT_S}
+    resumed = {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "failsafe_recovered")
+               if e["clock"] > RESTART_AT_S}
+    assert held and resumed == held  # the fleet held while no twin ran, then flew on
+    assert result["fleet"]["metrics"]["F1_arrival_rate"]["mean"] > 0
+
+
+def test_reordered_datagrams_are_logged_and_dropped(faulty_flight):
+    out, result = faulty_flight
+    assert result["twin"]["events"].get("out_of_order_sample", 0) > 0
+    assert result["fleet"]["events"].get("out_of_order_setpoint", 0) > 0
+
+
+def test_damaged_datagrams_are_logged_and_ignored_on_both_ends(faulty_flight):
+    out, result = faulty_flight
+    assert result["twin"]["events"].get("malformed_packet", 0) > 0
+    assert result["fleet"]["events"].get("malformed_packet", 0) > 0
+    damaged = (_events(out / "fleet" / "events.jsonl", "malformed_packet")
+               + _events(out / "twin" / "events.jsonl", "malformed_packet"))
+    assert any("truncated" in e["reason"] for e in damaged)
+    assert any("bad data" in e["reason"] for e in damaged)
