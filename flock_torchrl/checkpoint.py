@@ -55,7 +55,8 @@ def _run_state(experiment: "Experiment") -> dict[str, Any]:
     return {
         "algorithm": experiment.algorithm.state_dict(),
         "buffer": experiment.buffer.state_dict(),
-        "env": env.base_env.state_dict_for_checkpoint(),
+        # only FlockingEnv can save its episodes; another env's restart on resume
+        "env": env.base_env.state_dict_for_checkpoint() if experiment.flocking else None,
         "env_transform": env.transform.state_dict(),
         "carrier": _collector_carrier(experiment).clone(),
         "running_return": experiment.running_return.clone(),
@@ -65,9 +66,12 @@ def _run_state(experiment: "Experiment") -> dict[str, Any]:
 def _load_run_state(experiment: "Experiment", state: dict[str, Any]) -> None:
     experiment.algorithm.load_state_dict(state["algorithm"])
     experiment.buffer.load_state_dict(state["buffer"])
-    experiment.env.base_env.load_state_dict_from_checkpoint(state["env"])
     experiment.env.transform.load_state_dict(state["env_transform"])
-    _set_collector_carrier(experiment, state["carrier"])
+    if state["env"] is not None:
+        experiment.env.base_env.load_state_dict_from_checkpoint(state["env"])
+        _set_collector_carrier(experiment, state["carrier"])
+    else:
+        _set_collector_carrier(experiment, experiment.env.reset())
     experiment.running_return = state["running_return"]
 
 
@@ -148,13 +152,10 @@ class TrainedPolicy:
 
 def build_actor(cfg: TrainConfig, device: str | torch.device = "cpu") -> torch.nn.Module:
     """The (untrained) deterministic actor of `cfg`'s algorithm."""
-    from flock_torchrl.algorithms.common import EnvInfo, TrainingHyperparameters
-    from flock_torchrl.dynamics import observation_sizes
-    from flock_torchrl.envs import FlockingEnv
+    from flock_torchrl.algorithms.common import TrainingHyperparameters
+    from flock_torchrl.envs.factory import env_info_for
 
-    task = cfg.env.task_config()
-    env_info = EnvInfo(observation_sizes(task), FlockingEnv(num_envs=1, task=task).full_action_spec,
-                       task.n_agents, cfg.env.history_length, task)
+    env_info = env_info_for(cfg)
     exp = cfg.experiment
     hparams = TrainingHyperparameters(exp.gamma, exp.actor_lr, exp.critic_lr, exp.tau,
                                       exp.total_frames, exp.max_grad_norm)

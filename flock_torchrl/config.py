@@ -32,6 +32,10 @@ class EnvConfig:
     crash_on_collision: bool = False  # training option; evaluation always crashes
     crash_on_after_frames: int | None = None  # curriculum: crashes switch on from this frame
     task: dict[str, Any] = field(default_factory=dict)  # other TaskConfig fields
+    kind: str = "flocking"  # flocking (FlockingEnv) | pettingzoo (our ParallelEnv) | vmas
+    scenario: str | None = None  # kind=vmas: the VMAS scenario, e.g. navigation
+    max_steps: int = 100  # kind=vmas: episode length
+    scenario_kwargs: dict[str, Any] = field(default_factory=dict)  # kind=vmas: scenario args
 
     def task_config(self) -> TaskConfig:
         try:
@@ -134,6 +138,7 @@ class TrainConfig:
         for name, value in positive.items():
             if value < 1:
                 raise TrainConfigError(f"{name}={value!r} must be >= 1")
+        self._validate_env_kind()
         non_negative = {"experiment.updates_per_batch": exp.updates_per_batch,
                         "experiment.warmup_frames": exp.warmup_frames}
         for name, value in non_negative.items():
@@ -174,6 +179,27 @@ class TrainConfig:
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise TrainConfigError(f"device={self.device!r} but no CUDA device is available")
         return self
+
+    def _validate_env_kind(self) -> None:
+        from flock_torchrl.envs.factory import KINDS
+
+        env = self.env
+        if env.kind not in KINDS:
+            raise TrainConfigError(f"env.kind={env.kind!r} is not one of {list(KINDS)}")
+        if env.kind == "vmas":
+            if not env.scenario:
+                raise TrainConfigError("env.kind=vmas needs env.scenario (e.g. navigation)")
+            if env.max_steps < 1:
+                raise TrainConfigError(f"env.max_steps={env.max_steps!r} must be >= 1")
+        if env.kind != "flocking":
+            if self.algo.get("actor") == "bcddpg":
+                raise TrainConfigError(
+                    f"algo.actor=bcddpg reads the flocking task's observation blocks and "
+                    f"neighbour history, which env.kind={env.kind!r} does not provide; use "
+                    f"algo.actor=mlp")
+            if env.crash_on_after_frames is not None:
+                raise TrainConfigError(f"env.crash_on_after_frames applies to env.kind=flocking "
+                                       f"only, not {env.kind!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -10,13 +10,14 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
-from flock_torchrl.algorithms.common import EnvInfo, TrainingHyperparameters
+from flock_torchrl.algorithms.common import TrainingHyperparameters
 from flock_torchrl.config import TrainConfig
-from flock_torchrl.dynamics import observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.envs.factory import env_info_for, make_training_env
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.run_logger import RunLogger
@@ -39,11 +40,9 @@ class Experiment:
         self.device = torch.device(cfg.device)
         self.task = cfg.env.task_config()
         exp = cfg.experiment
-        self.env = with_neighbour_history(
-            FlockingEnv(num_envs=cfg.env.num_envs, seed=cfg.seed, device=self.device,
-                        task=self.task), cfg.env.history_length)
-        env_info = EnvInfo(observation_sizes(self.task), self.env.full_action_spec,
-                           self.task.n_agents, cfg.env.history_length, self.task)
+        self.flocking = cfg.env.kind == "flocking"  # FlockingEnv itself, not a foreign env
+        self.env = make_training_env(cfg.env, self.task, cfg.seed, self.device)
+        env_info = env_info_for(cfg, self.env)
         hparams = TrainingHyperparameters(gamma=exp.gamma, actor_lr=exp.actor_lr,
                                           critic_lr=exp.critic_lr, tau=exp.tau,
                                           total_frames=exp.total_frames,
@@ -113,7 +112,7 @@ class Experiment:
         resumed run switches at the same frame)."""
         after = self.cfg.env.crash_on_after_frames
         env = self.env.base_env
-        if after is not None and self.counters["frames"] >= after \
+        if self.flocking and after is not None and self.counters["frames"] >= after \
                 and not env.task.crash_on_collision:
             env.task = env.task.replace(crash_on_collision=True)
 
@@ -145,13 +144,12 @@ class Experiment:
         stats["updates_per_s"] = exp.updates_per_batch / max(elapsed, 1e-9)
         return stats
 
-    @staticmethod
-    def _batch_stats(batch: TensorDictBase) -> dict:
+    def _batch_stats(self, batch: TensorDictBase) -> dict:
         active = batch["agents", "status"] == 0
         reward = batch["next", "agents", "reward"].squeeze(-1)
         stats = {"reward_per_step": float(reward[active].mean()) if active.any() else 0.0}
         ended = batch["next", "done"].squeeze(-1)
-        if ended.any():
+        if self.flocking and ended.any():
             final = batch["next", "agents", "status"][ended]
             stats["train_arrival_rate"] = float((final == 1).float().mean())
             stats["episodes_ended"] = int(ended.sum())
@@ -170,27 +168,49 @@ class Experiment:
         return {"episode_return": float(finished.mean())} if finished.numel() else {}
 
     def evaluate_now(self) -> dict:
-        """F1-F9 of the deterministic policy on the fixed evaluation layouts, crashes on."""
-        env = with_neighbour_history(
-            FlockingEnv(num_envs=self.cfg.experiment.eval_episodes, device=self.device,
-                        task=self.eval_task), self.cfg.env.history_length)
-        traj = fly_episodes(env, self.algorithm.policy, self.eval_layouts)
-        metrics = evaluate_metrics(traj, self.eval_task)
+        """F1-F9 of the deterministic policy on the fixed evaluation layouts, crashes on (the
+        flocking task, natively or through PettingZoo); another task's mean episode return."""
         self.counters["last_eval_frames"] = self.counters["frames"]
-        score = metrics["F1_arrival_rate"]["mean"]
-        if score > self.counters.get("best_eval_f1", -1.0):
+        if self.cfg.env.kind == "vmas":
+            score = self._evaluate_return()
+            metrics = {"episode_return": {"mean": score}}
+        else:
+            env = with_neighbour_history(
+                FlockingEnv(num_envs=self.cfg.experiment.eval_episodes, device=self.device,
+                            task=self.eval_task), self.cfg.env.history_length)
+            traj = fly_episodes(env, self.algorithm.policy, self.eval_layouts)
+            metrics = evaluate_metrics(traj, self.eval_task)
+            score = metrics["F1_arrival_rate"]["mean"]
+        # the score: F1 on the flocking task, the mean episode return on another
+        if score > self.counters.get("best_eval_score", -math.inf):
             from flock_torchrl.checkpoint import save_policy
 
-            self.counters["best_eval_f1"] = score
+            self.counters["best_eval_score"] = score
             self.counters["best_eval_frames"] = self.counters["frames"]
             save_policy(self, self.run_dir / BEST_POLICY)
         return {f"eval/{name}": entry["mean"] for name, entry in metrics.items()
                 if isinstance(entry, dict) and entry.get("mean") is not None}
 
+    @torch.no_grad()
+    def _evaluate_return(self) -> float:
+        """Mean over episodes and agents of the summed reward, deterministic policy, one
+        episode per evaluation env (seeded by `experiment.eval_seed`)."""
+        exp = self.cfg.experiment
+        env = make_training_env(self.cfg.env, self.task, exp.eval_seed, self.device,
+                                num_envs=exp.eval_episodes)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(self.cfg.env.max_steps, self.algorithm.policy,
+                                  break_when_any_done=False)
+        env.close()
+        reward = rollout.get(("next", "agents", "reward")).squeeze(-1)
+        acting = rollout.get(("agents", "status")) == 0
+        return float((reward * acting).sum(1).mean())
+
     @staticmethod
     def _postfix(stats: dict) -> dict:
         keys = {"episode_return": "return", "updates_per_s": "upd/s",
-                "eval/F1_arrival_rate": "F1", "eval/F3_collision_rate": "F3"}
+                "eval/F1_arrival_rate": "F1", "eval/F3_collision_rate": "F3",
+                "eval/episode_return": "eval_return"}
         return {short: f"{stats[k]:.3g}" for k, short in keys.items() if k in stats}
 
     def _on_signal(self, signum, frame) -> None:

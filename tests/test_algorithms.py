@@ -36,6 +36,26 @@ def test_tiny_training_of_each_algorithm_writes_a_policy_that_flies(algo, extra,
     assert 0.0 <= rate <= 1.0
 
 
+@pytest.mark.parametrize("algo", ["bcddpg", "ddpg", "td3", "maddpg"])
+@pytest.mark.parametrize("env", ["vmas_navigation", "pettingzoo_flocking"])
+def test_each_algorithm_trains_on_another_env(algo, env, tmp_path):
+    """The loop and the algorithms unchanged on VMAS and through torchrl's PettingZooWrapper."""
+    stats = Experiment(train_config(f"env={env}", f"algo={algo}", "algo.actor=mlp",
+                                    "env.num_envs=4", "experiment.frames_per_batch=64",
+                                    "experiment.total_frames=512", "experiment.warmup_frames=128",
+                                    "experiment.eval_every_frames=256"), tmp_path).train()
+    assert stats["frames"] == 512 and stats["updates"] > 0
+    assert torch.isfinite(torch.tensor(stats["loss_value"]))
+    score = "eval/episode_return" if env.startswith("vmas") else "eval/F1_arrival_rate"
+    assert score in stats
+    assert load_trained_policy(tmp_path).config.env.kind == env.split("_")[0]
+
+
+def test_the_bcddpg_actor_needs_the_flocking_task():
+    with pytest.raises(TrainConfigError, match="algo.actor=bcddpg"):
+        train_config("env=vmas_navigation", "algo=bcddpg")
+
+
 @pytest.mark.parametrize("algo", ["td3", "maddpg"])
 def test_each_algorithm_learns_the_easy_task(algo, tmp_path):
     experiment = Experiment(train_config(*EASY, f"algo={algo}"), tmp_path)

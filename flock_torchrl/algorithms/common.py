@@ -44,7 +44,8 @@ class EnvInfo:
     action_spec: Composite  # full action spec, with the ("agents", "action") leaf
     n_agents: int
     history_length: int
-    task: TaskConfig
+    task: TaskConfig | None  # the flocking task; None for another task (env.kind=vmas)
+    kind: str = "flocking"  # env.kind: only "flocking" has the task's observation blocks
 
 
 class Algorithm(abc.ABC):

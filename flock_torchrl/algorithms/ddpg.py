@@ -6,6 +6,7 @@ optimizers for actor and critic, and `AdditiveGaussianModule` exploration anneal
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -73,9 +74,13 @@ class DDPG(Algorithm):
                  device: torch.device):
         super().__init__(config, env_info, hparams, device)
         sizes, net = env_info.observation_sizes, config.network
+        native = env_info.kind == "flocking"
+        if not native:  # another env's observation has no heading to turn the vectors by
+            net = dataclasses.replace(net, egocentric=False)
         task = env_info.task if config.scale_observations else None
-        actor = (make_bcddpg_actor(sizes, net, task) if config.actor == "bcddpg"
-                 else make_mlp_actor(sizes, net, task)).to(device)
+        self.action_dim = env_info.action_spec["agents", "action"].shape[-1]
+        actor = (make_bcddpg_actor(sizes, net, task, self.action_dim) if config.actor == "bcddpg"
+                 else make_mlp_actor(sizes, net, task, self.action_dim)).to(device)
         critic = self._make_critic(sizes, net, task).to(device)
         self.loss, critic_params = self._make_loss(actor, critic)
         self.loss.set_keys(reward=("agents", "reward"), done=("agents", "done"),
@@ -94,12 +99,12 @@ class DDPG(Algorithm):
             device=device)
         self._actor = actor
         self._exploration = TensorDictSequential(actor, self.noise)
-        self._observation_keys = OBS_KEYS + (["neighbour_history"] if config.actor == "bcddpg"
-                                             else [])
+        self._observation_keys = (OBS_KEYS + (["neighbour_history"] if config.actor == "bcddpg"
+                                              else [])) if native else ["observation"]
 
     def _make_critic(self, sizes: dict[str, int], net: NetworkConfig, task):
         """Q(s_i, a_i) of one UAV."""
-        return make_critic(sizes, net, task)
+        return make_critic(sizes, net, task, self.action_dim)
 
     def _make_loss(self, actor, critic):
         """The torchrl loss over `actor` and `critic`, and the critic parameters it trains."""

@@ -23,7 +23,7 @@ class MADDPG(DDPG):
     config_class = DDPGConfig
 
     def _make_critic(self, sizes: dict[str, int], net: NetworkConfig, task):
-        return make_central_critic(sizes, net, self.env_info.n_agents, task)
+        return make_central_critic(sizes, net, self.env_info.n_agents, task, self.action_dim)
 
     def _make_loss(self, actor, critic):
         loss, critic_params = super()._make_loss(actor, critic)

@@ -61,11 +61,12 @@ class FlockingParallelEnv(ParallelEnv):
     def step(self, actions: dict[str, np.ndarray]):
         if self._td is None:
             raise RuntimeError("call reset() before step()")
-        unknown = set(actions) - set(self.agents)
+        unknown = set(actions) - set(self.possible_agents)
         if unknown:
-            raise ValueError(f"actions for agents that are not active: {sorted(unknown)}")
+            raise ValueError(f"actions for unknown agents {sorted(unknown)}; agents are "
+                             f"{self.possible_agents}")
         action = torch.zeros(1, self.task.n_agents, 2)
-        for name, value in actions.items():
+        for name, value in actions.items():  # agents that left may still be sent one: ignored
             action[0, self.possible_agents.index(name)] = torch.as_tensor(
                 np.asarray(value, dtype=np.float32)).clamp(-1.0, 1.0)
         self._td.set(("agents", "action"), action)

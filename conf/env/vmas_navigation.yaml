@@ -1,0 +1,12 @@
+# VMAS's navigation scenario through torchrl's VmasEnv: another task, the same loop and algorithms.
+kind: vmas  # flocking | pettingzoo | vmas
+scenario: navigation  # the VMAS scenario
+n_agents: 3  # agents of the scenario
+num_envs: 64  # B, vectorized VMAS environments
+max_steps: 100  # episode length
+scenario_kwargs: {}  # other arguments of the scenario, e.g. {shared_rew: false}
+n_obstacles: 0  # unused by VMAS scenarios
+history_length: 4  # unused: only the flocking task has a neighbour history (actor must be mlp)
+crash_on_collision: false  # unused by VMAS scenarios
+crash_on_after_frames: null  # unused by VMAS scenarios
+task: {}  # unused by VMAS scenarios
