@@ -154,3 +154,39 @@ def test_estimate_follows_the_reported_motion(scripted_fleet):
 def test_bad_twin_settings_are_rejected_by_name(override, message):
     with pytest.raises(TwinConfigError, match=message):
         load_config(TwinConfig, None, [override])
+
+
+def test_a_trained_bcddpg_actor_commands_every_uav_with_its_neighbour_window():
+    server = TwinServer(TwinConfig(base_port=0,
+                                   policy="results/train_seed0/bcddpg_seed0_best.pt"))
+    try:
+        assert server.policy.history_length == 4
+        start = server.layout["agents", "pos"][0].double().numpy()
+        sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sink.bind(("127.0.0.1", 0))
+        now = server.now()
+        for uav in server.uavs:
+            uav.track.update(now, start[uav.index], np.array([0.15, 0.0]))
+            uav.fleet_addr = sink.getsockname()
+        steps = [server.control_step() for _ in range(3)]
+        assert all(step["commanded"] == list(range(6)) for step in steps)
+        window = list(server.history)
+        assert len(window) == 3 and window[0].shape == (1, 6, 25)
+        sink.settimeout(1.0)
+        messages, errors = decode_datagram(sink.recvfrom(4096)[0])
+        assert not errors and messages[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+        sink.close()
+    finally:
+        server.finish()
+
+
+def test_the_shipped_configs_load():
+    from pathlib import Path
+
+    from flock_torchrl.twin.fleet import FleetConfig
+    from flock_torchrl.twin.links import LinksConfig
+
+    conf = Path(__file__).resolve().parents[1] / "conf" / "twin"
+    assert load_config(FleetConfig, conf / "fleet.yaml").telemetry_rate_hz == 20.0
+    assert load_config(TwinConfig, conf / "twin.yaml").policy == "apf_spread"
+    assert load_config(LinksConfig, conf / "links.yaml").uplink.latency_s == 0.0

@@ -161,6 +161,11 @@ class TwinServer:
         start = self.layout["agents", "pos"][0]
         towards = self.layout["target_pos"][0] - start.mean(0)
         self.start_heading = math.atan2(float(towards[1]), float(towards[0]))
+        if self.policy is not None:  # the first call of an LSTM actor takes ~0.4 s: not in flight
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                obs = self.mirror.reset(self.layout.clone(), set_state=True)
+                self.policy.module(self._with_history(obs))
+            self.history.clear()
         self.selector = selectors.DefaultSelector()
         self.uavs: list[TwinUAV] = []
         for i in range(cfg.n_agents):
