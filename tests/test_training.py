@@ -56,6 +56,7 @@ def test_paper_preset_uses_table_one():
     assert (exp.actor_lr, exp.critic_lr, exp.gamma, exp.tau) == (1e-3, 5e-3, 0.9, 0.01)
     assert (exp.buffer_size, exp.batch_size) == (100_000, 500)
     assert cfg.algo["network"]["activation"] == "sigmoid"
+    assert cfg.env.task_config().rewards.approach == 100.0
 
 
 @pytest.mark.parametrize("override, named", [

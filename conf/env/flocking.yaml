@@ -5,4 +5,7 @@ num_envs: 64  # B, episodes collected at once
 history_length: 4  # steps of neighbour observations in the window (paper: 4)
 crash_on_collision: false  # colliding UAVs keep flying and pay the penalty; evaluation always crashes
 crash_on_after_frames: null  # curriculum: from this frame on, collisions crash (null: never)
-task: {}  # any other TaskConfig field (docs/task.md), e.g. {v_min: 0.05}
+# any other TaskConfig field (docs/task.md). The training reward weighs progress (r1) 200
+# instead of Table I's 100: at 100 a connected UAV loses nothing by waiting (r3 + r4 = 0)
+# and policies learn to fly slowly (docs/training.md, Results). Metrics do not use rewards.
+task: {rewards: {approach: 200.0}}

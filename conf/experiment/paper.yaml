@@ -16,3 +16,7 @@ experiment:
 algo:
   network:
     activation: sigmoid
+env:
+  task:
+    rewards:
+      approach: 100.0  # Table I's w_appro (the default training reward uses 200)
