@@ -154,3 +154,19 @@ def test_rotorpy_tracks_a_velocity_step_at_the_default_rate():
 def test_bad_fleet_settings_are_rejected_by_name(override, message):
     with pytest.raises(TwinConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         load_config(FleetConfig, None, [override])
+
+
+def test_offline_flight_on_vehicles_records_the_task_state():
+    from flock_torchrl.policies import make_policy
+    from flock_torchrl.rollout import layouts_td
+    from flock_torchrl.task import TaskConfig
+    from flock_torchrl.twin.offline import fly_on_vehicles
+    from flock_torchrl.twin.scale import TwinScale
+
+    task = TaskConfig().replace(n_agents=2, n_obstacles=1, max_steps=8)
+    traj = fly_on_vehicles(make_policy("greedy", task), task, layouts_td(task, 1, 0),
+                           TwinScale(), VehicleConfig())
+    assert traj.batch_size == (1, 9)
+    moved = traj["agents", "pos"][0, -1] - traj["agents", "pos"][0, 0]
+    to_target = traj["target_pos"][0, 0] - traj["agents", "pos"][0, 0]
+    assert ((moved * to_target).sum(-1) > 0).all()  # both flew towards the target
