@@ -13,10 +13,10 @@ from flock_torchrl.twin.events import read_events
 from flock_torchrl.twin.harness import FlightConfig, run_flight
 from flock_torchrl.twin.links import LinkConfig
 
-LOSS_BURST = [0.2, 1.0, 0.3]  # [start_s, end_s, loss], seconds from the fleet's first datagram
-OUTAGE = [1.0, 6.0]
+LOSS_BURST = [1.5, 2.5, 0.3]  # [start_s, end_s, loss], seconds from the fleet's first datagram
+OUTAGE = [2.5, 7.5]  # late enough that the start formation has spread out
 N = 3  # fewer UAVs than the clean flight: fewer UAV-UAV collisions muddle the fault checks
-SILENT_UAV, SILENT_AFTER_S = 2, 6.5  # fleet clock
+SILENT_UAV, SILENT_AFTER_S = 2, 8.0  # fleet clock
 RESTART_AT_S = 1.5
 STALE_AFTER_S = 0.3
 
@@ -29,7 +29,7 @@ def faulty_flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults")
     link = LinkConfig(latency_s=0.02, jitter_s=0.01, reorder=0.05, reorder_delay_s=0.08,
                       corrupt=0.03, truncate=0.03, loss_windows=[LOSS_BURST], outages=[OUTAGE])
-    cfg = FlightConfig(n_agents=N, layout_seed=2, max_steps=200, uplink=link, downlink=link,
+    cfg = FlightConfig(n_agents=N, layout_seed=2, max_steps=240, uplink=link, downlink=link,
                        fleet=[f"silent_uavs=[{SILENT_UAV}]", f"silent_after_s={SILENT_AFTER_S}"],
                        twin=[f"stale_after_s={STALE_AFTER_S}", "duration_s=40"], timeout_s=100)
     return out, run_flight(cfg, out)
@@ -46,6 +46,12 @@ def restarted_flight(tmp_path_factory):
 
 def _events(path, kind):
     return [e for e in read_events(path) if e["kind"] == kind]
+
+
+def _done_before(out, clock_s):
+    """UAVs that arrived or collided before `clock_s` of the fleet's clock."""
+    return {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "status")
+            if e["step"] * 0.05 < clock_s}
 
 
 def test_nothing_crashes(faulty_flight, restarted_flight):
@@ -67,9 +73,7 @@ def test_the_fleet_holds_through_the_outage_and_resumes(faulty_flight):
     holds = _events(out / "fleet" / "events.jsonl", "failsafe_hold")
     recovered = _events(out / "fleet" / "events.jsonl", "failsafe_recovered")
     # a UAV that arrived or collided before its set-points timed out holds anyway, unlogged
-    done = {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "status")
-            if e["step"] * 0.05 < OUTAGE[0] + 0.6}
-    flying = set(range(N)) - done
+    flying = set(range(N)) - _done_before(out, OUTAGE[0] + 0.6)
     assert len(flying) >= 2
     in_outage = [e for e in holds if OUTAGE[0] < e["clock"] < OUTAGE[0] + 1.0]
     assert {e["uav"] for e in in_outage} == flying
@@ -81,8 +85,9 @@ def test_the_twin_marks_uavs_stale_in_the_outage_and_recovers(faulty_flight):
     out, _ = faulty_flight
     stale = _events(out / "twin" / "events.jsonl", "stale")
     recovered = _events(out / "twin" / "events.jsonl", "recovered")
-    assert {e["uav"] for e in stale} == set(range(N))
-    assert {e["uav"] for e in recovered} == set(range(N))  # the silent UAV only falls silent later
+    flying = set(range(N)) - _done_before(out, OUTAGE[0])
+    assert {e["uav"] for e in stale} >= flying
+    assert {e["uav"] for e in recovered} >= flying  # the silent UAV only falls silent later
 
 
 def test_no_uav_is_ever_commanded_from_stale_state(faulty_flight, restarted_flight):

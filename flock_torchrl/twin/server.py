@@ -322,6 +322,9 @@ class TwinServer:
         for uav in self.uavs:
             age = math.inf if uav.track.time is None else now - uav.track.time
             stale = age > self.cfg.stale_after_s
+            if uav.status != dyn.FLYING:  # done: never commanded again, its silence is no event
+                uav.stale, uav.predicted_pos = stale, None
+                continue
             if stale and not uav.stale and uav.ever_heard:
                 self.events.log("stale", uav=uav.index, age_s=round(age, 3))
             elif not stale and uav.stale:
