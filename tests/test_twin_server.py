@@ -190,3 +190,21 @@ def test_the_shipped_configs_load():
     assert load_config(FleetConfig, conf / "fleet.yaml").telemetry_rate_hz == 20.0
     assert load_config(TwinConfig, conf / "twin.yaml").policy == "apf_spread"
     assert load_config(LinksConfig, conf / "links.yaml").uplink.latency_s == 0.0
+
+
+def test_calibration_recovers_a_known_velocity_lag():
+    from flock_torchrl.twin.calibration import calibrate
+
+    rng = np.random.default_rng(0)
+    alpha, dt = 0.3, 0.05
+    pos, vel = np.zeros(2), np.zeros(2)
+    ticks = []
+    for k in range(200):
+        command = rng.uniform(-0.3, 0.3, 2)
+        ticks.append({"t": k * dt, "pos": [pos.tolist()], "vel": [vel.tolist()],
+                      "command": [command.tolist()], "commanded": [0], "stale": [False]})
+        vel = vel + alpha * (command - vel)
+        pos = pos + vel * dt
+    result = calibrate(ticks)
+    assert result["alpha"] == pytest.approx(alpha, abs=1e-6)
+    assert result["one_step_error_calibrated"] < 1e-9 < result["one_step_error_task_model"]
