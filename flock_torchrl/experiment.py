@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 from tqdm import tqdm
 
 from flock_torchrl.algorithms.common import TrainingHyperparameters
@@ -56,6 +56,7 @@ class Experiment:
                                    auto_register_policy_transforms=False)
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(exp.buffer_size, device=self.device),
+            sampler=SamplerWithoutReplacement() if self.algorithm.on_policy else None,
             batch_size=exp.batch_size)
         self.eval_task = self.task.replace(crash_on_collision=True)
         self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
@@ -120,6 +121,8 @@ class Experiment:
         exp, counters = self.cfg.experiment, self.counters
         counters["frames"] += batch.numel()
         counters["batches"] += 1
+        if self.algorithm.on_policy:
+            self.buffer.empty()
         self.buffer.extend(self.algorithm.process_batch(batch))
         self.algorithm.after_collection(batch.numel())
         stats = self._batch_stats(batch)

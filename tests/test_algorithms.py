@@ -20,15 +20,25 @@ from flock_torchrl.models.central import CentralQ
 from flock_torchrl.policies import make_policy
 from flock_torchrl.rollout import layouts_td
 
-OFF_POLICY = [("td3", []), ("td3", ["algo.actor=mlp"]), ("maddpg", []),
-              ("maddpg", ["algo.actor=mlp"])]
+ALGOS = [("td3", []), ("td3", ["algo.actor=mlp"]), ("maddpg", []), ("maddpg", ["algo.actor=mlp"]),
+         ("ippo", []), ("ippo", ["algo.actor=mlp"]), ("mappo", [])]
+# on-policy: every collected batch is the buffer (PPO epochs x minibatches over it)
+PPO_EASY = ["experiment.updates_per_batch=8", "experiment.batch_size=128",
+            "experiment.warmup_frames=0", "experiment.buffer_size=512"]
 
 
-@pytest.mark.parametrize("algo, extra", OFF_POLICY)
+def easy(algo):
+    """The easy task's overrides for `algo` (its own noise setting only where it has one)."""
+    if algo in ("ippo", "mappo"):
+        return [o for o in EASY if not o.startswith("algo.")] + PPO_EASY
+    return EASY
+
+
+@pytest.mark.parametrize("algo, extra", ALGOS)
 def test_tiny_training_of_each_algorithm_writes_a_policy_that_flies(algo, extra, tmp_path):
     stats = Experiment(train_config(f"algo={algo}", *extra), tmp_path).train()
     assert stats["frames"] == 1024 and stats["updates"] > 0
-    assert all(torch.isfinite(torch.tensor(stats[k])) for k in ("loss_value", "q_value"))
+    assert all(torch.isfinite(torch.tensor(stats[k])) for k in ("loss_value", "loss_actor"))
     policy = load_trained_policy(tmp_path)
     assert policy.name == algo
     task = policy.config.env.task_config().replace(crash_on_collision=True)
@@ -36,7 +46,7 @@ def test_tiny_training_of_each_algorithm_writes_a_policy_that_flies(algo, extra,
     assert 0.0 <= rate <= 1.0
 
 
-@pytest.mark.parametrize("algo", ["bcddpg", "ddpg", "td3", "maddpg"])
+@pytest.mark.parametrize("algo", ["bcddpg", "ddpg", "td3", "maddpg", "ippo", "mappo"])
 @pytest.mark.parametrize("env", ["vmas_navigation", "pettingzoo_flocking"])
 def test_each_algorithm_trains_on_another_env(algo, env, tmp_path):
     """The loop and the algorithms unchanged on VMAS and through torchrl's PettingZooWrapper."""
@@ -56,9 +66,9 @@ def test_the_bcddpg_actor_needs_the_flocking_task():
         train_config("env=vmas_navigation", "algo=bcddpg")
 
 
-@pytest.mark.parametrize("algo", ["td3", "maddpg"])
+@pytest.mark.parametrize("algo", ["td3", "maddpg", "ippo", "mappo"])
 def test_each_algorithm_learns_the_easy_task(algo, tmp_path):
-    experiment = Experiment(train_config(*EASY, f"algo={algo}"), tmp_path)
+    experiment = Experiment(train_config(*easy(algo), f"algo={algo}"), tmp_path)
     experiment.train()
     task = experiment.eval_task
     layouts = layouts_td(task, 64, 2_000_000)
@@ -67,7 +77,7 @@ def test_each_algorithm_learns_the_easy_task(algo, tmp_path):
     assert learned >= 0.8 and learned > random + 0.5, (learned, random)
 
 
-@pytest.mark.parametrize("algo", ["td3", "maddpg"])
+@pytest.mark.parametrize("algo", ["td3", "maddpg", "ippo"])
 def test_resume_is_exact_for_each_algorithm(algo, tmp_path):
     straight = Experiment(train_config(f"algo={algo}"), tmp_path / "straight")
     straight.train()

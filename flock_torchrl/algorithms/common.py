@@ -52,6 +52,8 @@ class Algorithm(abc.ABC):
     """Builds an algorithm's networks, losses and optimizers, and performs its updates."""
 
     config_class: ClassVar[type]
+    # on-policy: each collected batch replaces the buffer's content, sampled without replacement
+    on_policy: ClassVar[bool] = False
 
     def __init__(self, config: Any, env_info: EnvInfo, hparams: TrainingHyperparameters,
                  device: torch.device):

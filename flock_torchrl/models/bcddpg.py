@@ -170,3 +170,13 @@ def make_critic(sizes: dict[str, int], net: NetworkConfig, task: TaskConfig | No
                                    final_init=net.final_layer_init),
                          in_keys=[keys["observation"], ACTION], out_keys=[STATE_ACTION_VALUE])
     return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), q)
+
+
+def make_value(sizes: dict[str, int], net: NetworkConfig,
+               task: TaskConfig | None = None) -> TensorDictSequential:
+    """V(s_i) for PPO: an MLP on the UAV's own observation (critic widths)."""
+    keys = _input_keys(net, ["observation"])
+    v = TensorDictModule(ConcatMLP(sizes["observation"], 1, net.critic_widths, net.activation,
+                                   input_scale=_scales(task, sizes)["observation"]),
+                         in_keys=[keys["observation"]], out_keys=[("agents", "state_value")])
+    return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), v)

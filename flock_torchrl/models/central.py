@@ -1,5 +1,6 @@
-"""MADDPG's centralized critic: Q_i(s_i, a_i, {s_j, a_j}_{j != i}) with parameters shared by
-the UAVs (each UAV's own inputs first, the others' after, in index order)."""
+"""Centralized critics with parameters shared by the UAVs (each UAV's own inputs first, the
+others' after, in index order): MADDPG's Q_i(s_i, a_i, {s_j, a_j}_{j != i}) and MAPPO's
+V_i(s_i, {s_j}_{j != i})."""
 
 from __future__ import annotations
 
@@ -7,14 +8,8 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-from flock_torchrl.models.bcddpg import (
-    ACTION,
-    STATE_ACTION_VALUE,
-    NetworkConfig,
-    _frame_modules,
-    _input_keys,
-    _scales,
-)
+from flock_torchrl.models.bcddpg import (ACTION, STATE_ACTION_VALUE, NetworkConfig,
+                                         _frame_modules, _input_keys, _scales, make_value)
 from flock_torchrl.models.mlp import make_mlp
 
 STATUS = ("agents", "status")
@@ -60,3 +55,35 @@ def make_central_critic(sizes: dict[str, int], net: NetworkConfig, n_agents: int
         in_keys=[keys["observation"], ("agents", "observation"), ACTION, STATUS],
         out_keys=[STATE_ACTION_VALUE])
     return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), q)
+
+
+class CentralValue(CentralQ):
+    """`CentralQ` without actions: V_i from its own observation and the others' (observation,
+    flying flag)."""
+
+    def __init__(self, n_agents: int, obs_size: int, widths, activation: str,
+                 own_scale: torch.Tensor, other_scale: torch.Tensor):
+        super().__init__(n_agents, obs_size, 0, widths, activation, own_scale, other_scale)
+
+    def forward(self, own_obs: torch.Tensor, world_obs: torch.Tensor,
+                status: torch.Tensor) -> torch.Tensor:
+        return super().forward(own_obs, world_obs, own_obs.new_zeros((*own_obs.shape[:-1], 0)),
+                               status)
+
+
+def make_central_value(sizes: dict[str, int], net: NetworkConfig, n_agents: int,
+                       task=None) -> TensorDictSequential:
+    """MAPPO's centralized value over `("agents", ...)` keys with batch `[..., N]`."""
+    scale = _scales(task, sizes)["observation"]
+    if scale is None:
+        scale = torch.ones(sizes["observation"])
+    keys = _input_keys(net, ["observation"])
+    v = TensorDictModule(
+        CentralValue(n_agents, sizes["observation"], net.critic_widths, net.activation,
+                     own_scale=scale, other_scale=scale),
+        in_keys=[keys["observation"], ("agents", "observation"), STATUS],
+        out_keys=[("agents", "state_value")])
+    return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), v)
+
+
+__all__ = ["CentralQ", "CentralValue", "make_central_critic", "make_central_value", "make_value"]
