@@ -173,7 +173,7 @@ class PPO(Algorithm):
         self.optimizer.step()
         out = {"loss_actor": losses["loss_objective"].detach(),
                "loss_value": losses["loss_critic"].detach()}
-        if "entropy" in losses.keys():
+        if "entropy" in losses:
             out["entropy"] = losses["entropy"].detach()
         return out
 
