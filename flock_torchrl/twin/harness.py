@@ -94,7 +94,7 @@ def run_flight(cfg: FlightConfig, out: str | Path) -> dict[str, Any]:
             if time.monotonic() > deadline:
                 raise RuntimeError("the flight ran past flight.timeout_s")
             if (cfg.restart_twin_at_s is not None and restarted is None
-                    and relays._clock_started
+                    and relays.clock_started
                     and time.monotonic() - relays.start_time >= cfg.restart_twin_at_s):
                 twin.kill()
                 twin.wait()

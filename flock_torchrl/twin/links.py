@@ -232,6 +232,11 @@ class LinkRelays:
         self.start_time = time.monotonic()
 
     @property
+    def clock_started(self) -> bool:
+        """Whether the window clock runs (always, unless it waits for the first datagram)."""
+        return self._clock_started or not self.cfg.clock_from_first_datagram
+
+    @property
     def listen_ports(self) -> list[int]:
         return [s.getsockname()[1] for s in self.fleet_socks]
 
