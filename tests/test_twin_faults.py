@@ -75,9 +75,9 @@ def test_the_fleet_holds_through_the_outage_and_resumes(faulty_flight):
     # a UAV that arrived or collided before its set-points timed out holds anyway, unlogged
     flying = set(range(N)) - _done_before(out, OUTAGE[0] + 0.6)
     assert len(flying) >= 2
-    in_outage = [e for e in holds if OUTAGE[0] < e["clock"] < OUTAGE[0] + 1.0]
+    in_outage = [e for e in holds if OUTAGE[0] < e["boot_s"] < OUTAGE[0] + 1.0]
     assert {e["uav"] for e in in_outage} == flying
-    after = [e for e in recovered if OUTAGE[1] <= e["clock"] < OUTAGE[1] + 1.0]
+    after = [e for e in recovered if OUTAGE[1] <= e["boot_s"] < OUTAGE[1] + 1.0]
     assert {e["uav"] for e in after} == flying
 
 
@@ -124,10 +124,11 @@ def test_the_restarted_twin_takes_over(restarted_flight):
                                             "setpoint_clock_reset")}
     assert taken_over and taken_over <= commanded
     held = {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "failsafe_hold")
-            if e["clock"] > RESTART_AT_S}
+            if e["boot_s"] > RESTART_AT_S}
     resumed = {e["uav"] for e in _events(out / "fleet" / "events.jsonl", "failsafe_recovered")
-               if e["clock"] > RESTART_AT_S}
-    assert held and resumed == held  # the fleet held while no twin ran, then flew on
+               if e["boot_s"] > RESTART_AT_S}
+    assert held and resumed  # the fleet held while no twin ran, then flew on ...
+    assert held - resumed <= _done_before(out, float("inf"))  # ... unless hit while holding
     assert result["fleet"]["metrics"]["F1_arrival_rate"]["mean"] > 0
 
 

@@ -18,6 +18,7 @@ noise_seed: 0            # seed of that noise
 silent_uavs: []          # fault injection: these UAVs stop sending ...
 silent_after_s: .inf     # ... after this many seconds of the fleet's clock
 linger_s: 0.5            # keep serving this long after the episode ends
+max_lag_s: 0.1           # behind real time by more than this: the simulation pauses instead of catching up
 out_dir: null            # trajectory/, metrics.json, summary.json, events.jsonl (null: nothing written)
 scale:                   # task units <-> metres and seconds (flock_torchrl/twin/scale.py)
   metres_per_unit: 5.0   # one task unit in metres: the area is 10 m x 10 m, v_max 1.5 m/s

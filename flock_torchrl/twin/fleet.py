@@ -15,6 +15,10 @@ time at `vehicle.physics_rate_hz`:
   state (`dynamics.detect_collisions`, `update_status`): an arrived or collided UAV holds
   where it stopped, ignores set-points and reports its status in HEARTBEAT.
 
+The fleet runs in real time. When the CPU cannot keep up and the simulation falls more than
+`max_lag_s` behind, the simulated world pauses (`fell_behind`) instead of rushing to catch up;
+the UAVs' clock (`time_boot_ms`, TIMESYNC) is simulated time plus those pauses, so it stays
+within `max_lag_s` of the wall clock and the twin's clock offset holds.
 The episode ends when no UAV flies or after `max_steps` steps. With `out_dir` the fleet writes
 `trajectory/` (a `TensorDict.memmap` `[1, T + 1]` with `rollout.STATE_KEYS`, task units),
 `metrics.json` (`metrics.evaluate_metrics` of that trajectory), `summary.json` and `events.jsonl`.
@@ -79,6 +83,7 @@ class FleetConfig:
     silent_uavs: list[int] = field(default_factory=list)  # these UAVs stop reporting ...
     silent_after_s: float = math.inf  # ... after this many seconds (fault injection)
     linger_s: float = 0.5  # keep serving this long after the episode ends
+    max_lag_s: float = 0.1  # behind real time by more than this: pause the simulation instead
     out_dir: str | None = None  # where trajectory/, metrics.json, summary.json go
     scale: TwinScale = field(default_factory=TwinScale)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
@@ -106,6 +111,7 @@ class FleetConfig:
         require(self.telemetry_rate_hz <= self.vehicle.physics_rate_hz,
                 f"fleet.telemetry_rate_hz={self.telemetry_rate_hz!r} must be <= "
                 f"vehicle.physics_rate_hz={self.vehicle.physics_rate_hz!r}")
+        finite_positive("fleet.max_lag_s", self.max_lag_s)
         for name in ("position_noise_m", "velocity_noise_mps", "linger_s"):
             value = getattr(self, name)
             require(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
@@ -173,8 +179,10 @@ class Fleet:
             self.selector.register(sock, selectors.EVENT_READ, uav)
         self.start_heading = heading
         self.clock = 0.0  # simulated seconds since start
-        self.wall_start = time.monotonic()
+        self.boot = time.monotonic()  # the UAVs' clock (time_boot_ms, TIMESYNC) runs from here
+        self.wall_start = self.boot  # the wall time at which the simulation would be at 0
         self.max_lag_s = 0.0
+        self.paused_s = 0.0
         self.records: list[dict[str, np.ndarray]] = []
         self.headings = np.full(cfg.n_agents, heading)
         self.has_collided = np.zeros(cfg.n_agents, dtype=bool)
@@ -220,7 +228,13 @@ class Fleet:
                 uav.setpoint_ned = np.array([message.vx, message.vy, message.vz])
                 uav.setpoint_time = self.clock
         elif kind == "TIMESYNC" and message.tc1 == 0:
-            self._send(uav, uav.encoder.timesync(int(self.clock * 1e9), message.ts1))
+            self._send(uav, uav.encoder.timesync(int(self.boot_time() * 1e9), message.ts1))
+
+    def boot_time(self) -> float:
+        """Seconds of the UAVs' own clock: simulated time plus the pauses, i.e. the wall time
+        since the fleet started at which the simulation was due to reach its present state
+        (within `max_lag_s` of the wall clock)."""
+        return self.clock + (self.wall_start - self.boot)
 
     def _can_send(self, uav: FleetUAV) -> bool:
         return not (uav.index in self.cfg.silent_uavs and self.clock >= self.cfg.silent_after_s)
@@ -242,10 +256,12 @@ class Fleet:
             uav.holding, uav.hold_position = True, uav.vehicle.position.copy()
             if uav.status == dyn.FLYING:
                 self.events.log("failsafe_hold", uav=uav.index, clock=round(self.clock, 3),
+                                boot_s=round(self.boot_time(), 3),
                                 since_setpoint_s=round(self.clock - uav.setpoint_time, 3))
         elif not should_hold and uav.holding:
             uav.holding = False
-            self.events.log("failsafe_recovered", uav=uav.index, clock=round(self.clock, 3))
+            self.events.log("failsafe_recovered", uav=uav.index, clock=round(self.clock, 3),
+                            boot_s=round(self.boot_time(), 3))
         if uav.holding:
             return uav.vehicle.hold_velocity(uav.hold_position)
         n, e, d = uav.setpoint_ned
@@ -323,7 +339,7 @@ class Fleet:
         self.events.log("started", ports=self.ports, twin=[list(u.twin_addr) for u in self.uavs],
                         system_ids=[u.system_id for u in self.uavs],
                         layout_seed=cfg.layout_seed)
-        self.wall_start = time.monotonic()
+        self.boot = self.wall_start = time.monotonic()
         self._record(self.true_state())
         tick, end_tick = 0, None
         while not self.stop_requested:
@@ -334,6 +350,11 @@ class Fleet:
                 self._send_telemetry()
             lag = time.monotonic() - self.wall_start - self.clock
             self.max_lag_s = max(self.max_lag_s, lag)
+            if lag > cfg.max_lag_s:  # starved: the world pauses rather than rushing to catch up
+                self.wall_start += lag
+                self.paused_s += lag
+                self.events.log("fell_behind", lag_s=round(lag, 3), clock=round(self.clock, 3))
+                lag = 0.0
             self._receive(timeout=max(0.0, -lag))
             for uav in self.uavs:
                 uav.vehicle.step(self._velocity_command(uav))
@@ -351,7 +372,7 @@ class Fleet:
         return self.finish()
 
     def _send_telemetry(self) -> None:
-        time_ms = int(round(self.clock * 1000))
+        time_ms = int(round(self.boot_time() * 1000))
         for uav in self.uavs:
             pos, vel = enu_to_ned(uav.vehicle.position), enu_to_ned(uav.vehicle.velocity)
             if self.cfg.position_noise_m:
@@ -361,10 +382,10 @@ class Fleet:
             self._send(uav, uav.encoder.local_position(time_ms, pos, vel))
 
     def finish(self) -> dict[str, Any]:
-        wall = time.monotonic() - self.wall_start
+        wall = time.monotonic() - self.boot
         summary = {"steps": len(self.records) - 1, "sim_s": self.clock, "wall_s": wall,
                    "real_time_factor": self.clock / wall if wall > 0 else None,
-                   "max_lag_s": self.max_lag_s, "final_status": [u.status for u in self.uavs],
+                   "max_lag_s": self.max_lag_s, "paused_s": self.paused_s, "final_status": [u.status for u in self.uavs],
                    "events": dict(self.events.counts)}
         traj = self.trajectory()
         summary["metrics"] = evaluate_metrics(traj, self.task)
