@@ -55,10 +55,10 @@ def _run_state(experiment: "Experiment") -> dict[str, Any]:
     return {
         "algorithm": experiment.algorithm.state_dict(),
         "buffer": experiment.buffer.state_dict(),
-        # only FlockingEnv can save its episodes; another env's restart on resume
-        "env": env.base_env.state_dict_for_checkpoint() if experiment.flocking else None,
-        "env_transform": env.transform.state_dict(),
-        "carrier": _collector_carrier(experiment).clone(),
+        # only FlockingEnv in this process can save its episodes; others restart on resume
+        "env": env.base_env.state_dict_for_checkpoint() if experiment.exact_resume else None,
+        "env_transform": env.transform.state_dict() if experiment.exact_resume else None,
+        "carrier": _collector_carrier(experiment).clone() if experiment.exact_resume else None,
         "running_return": experiment.running_return.clone(),
     }
 
@@ -66,11 +66,11 @@ def _run_state(experiment: "Experiment") -> dict[str, Any]:
 def _load_run_state(experiment: "Experiment", state: dict[str, Any]) -> None:
     experiment.algorithm.load_state_dict(state["algorithm"])
     experiment.buffer.load_state_dict(state["buffer"])
-    experiment.env.transform.load_state_dict(state["env_transform"])
     if state["env"] is not None:
+        experiment.env.transform.load_state_dict(state["env_transform"])
         experiment.env.base_env.load_state_dict_from_checkpoint(state["env"])
         _set_collector_carrier(experiment, state["carrier"])
-    else:
+    elif experiment.workers == 1:
         _set_collector_carrier(experiment, experiment.env.reset())
     experiment.running_return = state["running_return"]
 

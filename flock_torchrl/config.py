@@ -63,6 +63,7 @@ class ExperimentConfig:
     critic_lr: float = 5e-3  # (paper: 5e-3)
     tau: float = 0.01  # soft target update (paper: 0.01)
     max_grad_norm: float | None = 10.0  # gradient clipping; null: none
+    collector_workers: int = 1  # > 1: torchrl MultiSyncCollector, env.num_envs episodes each
     eval_every_frames: int = 50_000  # periodic evaluation cadence
     eval_episodes: int = 100  # episodes of each periodic evaluation (M = env.n_obstacles)
     eval_seed: int = 2_000_000  # layout seed of the periodic evaluation
@@ -139,6 +140,19 @@ class TrainConfig:
             if value < 1:
                 raise TrainConfigError(f"{name}={value!r} must be >= 1")
         self._validate_env_kind()
+        if exp.collector_workers < 1:
+            raise TrainConfigError(f"experiment.collector_workers={exp.collector_workers!r} "
+                                   f"must be >= 1")
+        if exp.collector_workers > 1:
+            if exp.frames_per_batch % (exp.collector_workers * env.num_envs):
+                raise TrainConfigError(
+                    f"experiment.frames_per_batch={exp.frames_per_batch} must be a multiple of "
+                    f"experiment.collector_workers x env.num_envs = "
+                    f"{exp.collector_workers * env.num_envs}")
+            if env.crash_on_after_frames is not None:
+                raise TrainConfigError("env.crash_on_after_frames needs "
+                                       "experiment.collector_workers=1 (the envs live in the "
+                                       "worker processes)")
         non_negative = {"experiment.updates_per_batch": exp.updates_per_batch,
                         "experiment.warmup_frames": exp.warmup_frames}
         for name, value in non_negative.items():

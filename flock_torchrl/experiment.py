@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import signal
 import time
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 from tqdm import tqdm
@@ -49,11 +50,23 @@ class Experiment:
                                           max_grad_norm=exp.max_grad_norm)
         self.algorithm = cfg.algorithm_class()(cfg.algorithm_config(), env_info, hparams,
                                                self.device)
-        self.collector = Collector(self.env, self.algorithm.exploration_policy,
-                                   frames_per_batch=exp.frames_per_batch, total_frames=-1,
-                                   device=self.device,
-                                   # the neighbour window is the env's (CatFrames); no primer
-                                   auto_register_policy_transforms=False)
+        self.workers = exp.collector_workers
+        # exact resume needs the env's episodes in this process
+        self.exact_resume = self.flocking and self.workers == 1
+        if self.workers == 1:
+            self.collector = Collector(self.env, self.algorithm.exploration_policy,
+                                       frames_per_batch=exp.frames_per_batch, total_frames=-1,
+                                       device=self.device,
+                                       # the neighbour window is the env's (CatFrames); no primer
+                                       auto_register_policy_transforms=False)
+        else:
+            make_env = functools.partial(make_training_env, cfg.env, self.task, cfg.seed,
+                                         cfg.device)
+            self.collector = MultiSyncCollector(
+                [make_env] * self.workers, self.algorithm.exploration_policy,
+                frames_per_batch=exp.frames_per_batch, total_frames=-1, device=self.device,
+                cat_results=0)  # batch [workers x num_envs, T]
+            self.collector.set_seed(cfg.seed)
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(exp.buffer_size, device=self.device),
             sampler=SamplerWithoutReplacement() if self.algorithm.on_policy else None,
@@ -64,7 +77,7 @@ class Experiment:
         self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,
                          "last_eval_frames": 0, "last_checkpoint_frames": 0}
         self.logger = RunLogger(self.run_dir / "logs", cfg.logger, cfg.to_dict())
-        self.running_return = torch.zeros(cfg.env.num_envs, device=self.device)
+        self.running_return = torch.zeros(self.workers * cfg.env.num_envs, device=self.device)
         self._stop_signal: str | None = None
 
     # ------------------------------------------------------------------ loop
@@ -142,6 +155,8 @@ class Experiment:
                         f"{counters['frames']}); the last good checkpoint is kept: "
                         f"{checkpointer.latest()}")
                 totals[name] = totals.get(name, 0.0) + value
+        if self.workers > 1:
+            self.collector.update_policy_weights_()
         elapsed = time.perf_counter() - update_start
         stats.update({k: v / max(exp.updates_per_batch, 1) for k, v in totals.items()})
         stats["updates_per_s"] = exp.updates_per_batch / max(elapsed, 1e-9)

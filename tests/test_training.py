@@ -68,6 +68,9 @@ def test_paper_preset_uses_table_one():
     ("algo._target_=flock_torchrl.task.TaskConfig", "Algorithm"),
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
+    ("experiment.collector_workers=0", "collector_workers"),
+    ("experiment.collector_workers=3", "collector_workers x env.num_envs"),
+    ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
 ])
 def test_bad_training_settings_are_named(override, named):
     with pytest.raises(TrainConfigError, match=named):
@@ -258,3 +261,17 @@ def test_crash_curriculum_switches_crashes_on_at_the_given_frame(tmp_path):
     restore(resumed, tmp_path)
     resumed.train(stop_after_frames=640)
     assert resumed.env.base_env.task.crash_on_collision
+
+
+def test_training_with_two_collector_processes_runs_and_resumes(tmp_path):
+    """experiment.collector_workers=2: MultiSyncCollector, each worker with env.num_envs episodes;
+    a resume continues (the workers' episodes restart: exact resume needs one process)."""
+    cfg = train_config("experiment.collector_workers=2", "experiment.frames_per_batch=256")
+    experiment = Experiment(cfg, tmp_path)
+    stats = experiment.train(stop_after_frames=512)
+    assert stats["frames"] == 512 and stats["updates"] > 0
+    assert experiment.running_return.shape == (16,)  # 2 workers x 8 episodes
+    resumed = Experiment(cfg, tmp_path)
+    restore(resumed, tmp_path)
+    assert resumed.train()["frames"] == 1024
+    assert load_trained_policy(tmp_path).frames == 1024

@@ -1,4 +1,5 @@
 # The training task: FlockingEnv with the neighbour-history window BCDDPG's LSTM reads.
+kind: flocking  # flocking (FlockingEnv) | pettingzoo | vmas (docs/algorithms.md)
 n_agents: 6  # N
 n_obstacles: 6  # M (paper trains on 6)
 num_envs: 64  # B, episodes collected at once

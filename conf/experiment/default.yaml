@@ -12,6 +12,7 @@ actor_lr: 0.001  # (paper: 1e-3)
 critic_lr: 0.005  # (paper: 5e-3)
 tau: 0.01  # soft target update rate (paper: 0.01)
 max_grad_norm: 10.0  # gradient-norm clip for each optimizer; null: no clipping
+collector_workers: 1  # > 1: that many collector processes (MultiSyncCollector), env.num_envs episodes each
 eval_every_frames: 50000  # periodic evaluation (deterministic policy, crashes on)
 eval_episodes: 100  # episodes of each periodic evaluation, M = env.n_obstacles
 eval_seed: 2000000  # layout seed of the periodic evaluation
