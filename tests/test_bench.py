@@ -111,3 +111,14 @@ def test_bench_algos_times_every_algorithm_against_ddpg(tmp_path, capsys):
 def test_bench_algos_rejects_an_unknown_algorithm():
     with pytest.raises(SystemExit):
         bench.run(["algos", "--algos", "bcddpg,sac"])
+
+
+def test_bench_collect_compares_one_and_two_collector_processes(tmp_path, capsys):
+    path = tmp_path / "collect.json"
+    bench.run(["collect", "--batch-sizes", "4", "--workers", "2", "--steps", "2", "--repeats",
+               "2", "--json", str(path)])
+    printed = capsys.readouterr().out
+    assert "flock-bench collect" in printed and "threads: 1" in printed
+    fig = json.loads(path.read_text())["figures"]["4"]
+    assert fig["frames_per_s"]["1"] > 0 and fig["frames_per_s"]["2"] > 0
+    assert fig["ratio_multi_over_single"] == fig["frames_per_s"]["2"] / fig["frames_per_s"]["1"]

@@ -8,6 +8,8 @@ Subcommands:
             breakdown of one update (`bench/train.py`).
     algos   the same timers for every algorithm of conf/algo (bcddpg, ddpg, td3, maddpg), each
             also relative to DDPG measured in the same run (`bench/train.py`).
+    collect one collector process against `--workers` (MultiSyncCollector) at total batch
+            sizes B (`bench/collect.py`).
 
 Every figure is the median of `--repeats` timed repeats after a warm-up; the compared subjects
 are timed interleaved (A, B, A, B, ...) so that load from other processes hits both alike.
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from flock_torchrl.bench import collect as collect_bench
 from flock_torchrl.bench import env as env_bench
 from flock_torchrl.bench import train as train_bench
 
@@ -33,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     env_bench.add_parser(sub)
     train_bench.add_parser(sub)
+    collect_bench.add_parser(sub)
     return parser
 
 
