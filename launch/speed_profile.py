@@ -1,0 +1,52 @@
+"""How fast trained policies fly: mean commanded speed (fraction of v_max) of flying UAVs and the
+end state, on 200 layouts without obstacles and with M = 6 (crashes on, deterministic policy).
+
+    python launch/speed_profile.py results/train_seeds01/bcddpg_seed0_best.pt [more policies]
+"""
+
+from __future__ import annotations
+
+import sys
+
+import torch
+
+from flock_torchrl.checkpoint import load_trained_policy
+from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.rollout import layouts_td
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+
+@torch.no_grad()
+def profile(path: str, n_obstacles: int, episodes: int = 200, seed: int = 5) -> dict:
+    trained = load_trained_policy(path)
+    task = trained.config.env.task_config().replace(n_obstacles=n_obstacles,
+                                                    crash_on_collision=True)
+    env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
+                                 trained.history_length)
+    speeds = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset(layouts_td(task, episodes, seed), set_state=True)
+        for _ in range(task.max_steps):
+            td = trained.module(td)
+            flying = td["agents", "status"] == 0
+            speeds.append((td["agents", "action"][..., 0][flying] + 1) / 2)
+            td = step_mdp(env.step(td), keep_other=True)
+    status = td["agents", "status"]
+    return {"speed": float(torch.cat(speeds).mean()), "arrived": float((status == 1).float().mean()),
+            "collided": float((status == 2).float().mean()),
+            "stray": float((status == 0).float().mean())}
+
+
+def main(paths: list[str]) -> None:
+    torch.set_num_threads(1)
+    print("threads: 1; speed = mean commanded speed / v_max of flying UAVs (v_min = 0)")
+    print(f"{'policy':60s} {'M':>2s} {'speed':>6s} {'arrived':>8s} {'collided':>9s} {'stray':>6s}")
+    for path in paths:
+        for m in (0, 6):
+            r = profile(path, m)
+            print(f"{path:60s} {m:2d} {r['speed']:6.3f} {r['arrived']:8.3f} {r['collided']:9.3f} "
+                  f"{r['stray']:6.3f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
