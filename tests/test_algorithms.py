@@ -7,7 +7,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictSequential
-from test_training import EASY, TINY, arrival_rate, train_config
+from test_training import EASY, TINY, arrival_rate, assert_learns_the_easy_task, train_config
 from torchrl.modules import AdditiveGaussianModule
 
 from flock_torchrl import CONF_DIR
@@ -17,7 +17,6 @@ from flock_torchrl.config import TrainConfigError, train_config_from_hydra
 from flock_torchrl.experiment import Experiment
 from flock_torchrl.models import NetworkConfig, make_critic, make_mlp_actor
 from flock_torchrl.models.central import CentralQ
-from flock_torchrl.policies import make_policy
 from flock_torchrl.rollout import layouts_td
 
 ALGOS = [("td3", []), ("td3", ["algo.actor=mlp"]), ("maddpg", []), ("maddpg", ["algo.actor=mlp"]),
@@ -68,13 +67,7 @@ def test_the_bcddpg_actor_needs_the_flocking_task():
 
 @pytest.mark.parametrize("algo", ["td3", "maddpg", "ippo", "mappo"])
 def test_each_algorithm_learns_the_easy_task(algo, tmp_path):
-    experiment = Experiment(train_config(*easy(algo), f"algo={algo}"), tmp_path)
-    experiment.train()
-    task = experiment.eval_task
-    layouts = layouts_td(task, 64, 2_000_000)
-    learned = arrival_rate(experiment.algorithm.policy, task, layouts)
-    random = arrival_rate(make_policy("random", task), task, layouts)
-    assert learned >= 0.8 and learned > random + 0.5, (learned, random)
+    assert_learns_the_easy_task(Experiment(train_config(*easy(algo), f"algo={algo}"), tmp_path))
 
 
 @pytest.mark.parametrize("algo", ["td3", "maddpg", "ippo"])
@@ -243,13 +236,7 @@ def compose_user(folder: Path, *overrides):
 def test_a_user_algorithm_plugged_by_config_alone_learns(user_algo_dir, tmp_path):
     cfg = compose_user(user_algo_dir, *[o for o in EASY if not o.startswith("algo.")])
     assert cfg.algorithm_class() is OneStepAlgorithm
-    experiment = Experiment(cfg, tmp_path / "run")
-    experiment.train()
-    task = experiment.eval_task
-    layouts = layouts_td(task, 64, 2_000_000)
-    learned = arrival_rate(experiment.algorithm.policy, task, layouts)
-    random = arrival_rate(make_policy("random", task), task, layouts)
-    assert learned >= 0.8 and learned > random + 0.5, (learned, random)
+    assert_learns_the_easy_task(Experiment(cfg, tmp_path / "run"))
     assert load_trained_policy(tmp_path / "run").name == "one_step"
 
 

@@ -93,15 +93,19 @@ def arrival_rate(policy, task, layouts, history_length=4):
     return evaluate_metrics(fly_episodes(env, policy, layouts), task)["F1_arrival_rate"]["mean"]
 
 
-@pytest.mark.parametrize("algo", ["bcddpg", "ddpg"])
-def test_short_training_learns_to_reach_the_target_on_an_easy_task(algo, tmp_path):
-    experiment = Experiment(train_config(*EASY, f"algo={algo}"), tmp_path)
+def assert_learns_the_easy_task(experiment):
+    """Train `experiment`; its policy must arrive >= 80 % and 50 points above the random one."""
     experiment.train()
     task = experiment.eval_task
     layouts = layouts_td(task, 64, 2_000_000)
     learned = arrival_rate(experiment.algorithm.policy, task, layouts)
     random = arrival_rate(make_policy("random", task), task, layouts)
     assert learned >= 0.8 and learned > random + 0.5, (learned, random)
+
+
+@pytest.mark.parametrize("algo", ["bcddpg", "ddpg"])
+def test_short_training_learns_to_reach_the_target_on_an_easy_task(algo, tmp_path):
+    assert_learns_the_easy_task(Experiment(train_config(*EASY, f"algo={algo}"), tmp_path))
 
 
 # ---------------------------------------------------------------- the loop

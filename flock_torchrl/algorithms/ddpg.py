@@ -43,12 +43,7 @@ class DDPGConfig:
             self.network = NetworkConfig(**self.network)
 
     def validate(self) -> None:
-        if self.actor not in ACTOR_KINDS:
-            raise AlgorithmConfigError(f"algo.actor={self.actor!r} is not one of {ACTOR_KINDS}")
-        try:
-            activation_class(self.network.activation)
-        except ValueError as error:
-            raise AlgorithmConfigError(f"algo.network.{error}") from error
+        validate_actor(self.actor, self.network)
         if not 0 <= self.noise_sigma_end <= self.noise_sigma_init:
             raise AlgorithmConfigError(
                 f"algo.noise_sigma_end={self.noise_sigma_end} must be in "
@@ -60,9 +55,18 @@ class DDPGConfig:
             raise AlgorithmConfigError(f"algo.action_penalty={self.action_penalty} must be >= 0")
         if self.reward_scale <= 0:
             raise AlgorithmConfigError(f"algo.reward_scale={self.reward_scale} must be > 0")
-        if self.network.lstm_hidden < 1:
-            raise AlgorithmConfigError(f"algo.network.lstm_hidden={self.network.lstm_hidden} "
-                                       f"must be >= 1")
+
+
+def validate_actor(actor: str, network: NetworkConfig) -> None:
+    """The actor kind and network settings every actor-based algorithm shares."""
+    if actor not in ACTOR_KINDS:
+        raise AlgorithmConfigError(f"algo.actor={actor!r} is not one of {ACTOR_KINDS}")
+    try:
+        activation_class(network.activation)
+    except ValueError as error:
+        raise AlgorithmConfigError(f"algo.network.{error}") from error
+    if network.lstm_hidden < 1:
+        raise AlgorithmConfigError(f"algo.network.lstm_hidden={network.lstm_hidden} must be >= 1")
 
 
 class DDPG(Algorithm):

@@ -23,10 +23,9 @@ from torchrl.objectives.value import GAE
 
 from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, EnvInfo,
                                              TrainingHyperparameters)
-from flock_torchrl.algorithms.ddpg import ACTOR_KINDS, OBS_KEYS
+from flock_torchrl.algorithms.ddpg import OBS_KEYS, validate_actor
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_mlp_actor
 from flock_torchrl.models.central import make_central_value, make_value
-from flock_torchrl.models.mlp import activation_class
 
 LOC, SCALE = ("agents", "action_preactivation"), ("agents", "action_scale")
 ACTION, LOG_PROB = ("agents", "action"), ("agents", "action_log_prob")
@@ -54,12 +53,7 @@ class PPOConfig:
             self.network = NetworkConfig(**self.network)
 
     def validate(self) -> None:
-        if self.actor not in ACTOR_KINDS:
-            raise AlgorithmConfigError(f"algo.actor={self.actor!r} is not one of {ACTOR_KINDS}")
-        try:
-            activation_class(self.network.activation)
-        except ValueError as error:
-            raise AlgorithmConfigError(f"algo.network.{error}") from error
+        validate_actor(self.actor, self.network)
         if not 0 < self.clip_epsilon < 1:
             raise AlgorithmConfigError(f"algo.clip_epsilon={self.clip_epsilon} must be in (0, 1)")
         if not 0 <= self.gae_lambda <= 1:

@@ -38,7 +38,7 @@ import numpy as np
 
 from flock_torchrl.twin.config import load_config
 from flock_torchrl.twin.events import EventLog
-from flock_torchrl.twin.scale import TwinConfigError, require
+from flock_torchrl.twin.scale import require
 
 MAX_DATAGRAM = 65535
 DIRECTIONS = ("uplink", "downlink")  # fleet -> twin, twin -> fleet
