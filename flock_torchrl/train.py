@@ -27,7 +27,9 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
     finished = stats["frames"] >= cfg.experiment.total_frames or (
         cfg.experiment.max_wall_minutes is not None
         and stats["train_seconds"] >= 60 * cfg.experiment.max_wall_minutes)
-    if cfg.experiment.final_eval and finished and stats["stopped_by"] is None:
+    # the evaluation protocol is the flocking task's (natively or through PettingZoo)
+    if cfg.experiment.final_eval and finished and stats["stopped_by"] is None \
+            and cfg.env.kind != "vmas":
         from flock_torchrl.evaluate import evaluate_trained
 
         evaluate_trained(cfg, run_dir)
