@@ -28,6 +28,7 @@ import sys
 
 from flock_torchrl.bench import collect as collect_bench
 from flock_torchrl.bench import env as env_bench
+from flock_torchrl.bench import export as export_bench
 from flock_torchrl.bench import train as train_bench
 
 
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     env_bench.add_parser(sub)
     train_bench.add_parser(sub)
     collect_bench.add_parser(sub)
+    export_bench.add_parser(sub)
     return parser
 
 

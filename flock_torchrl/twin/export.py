@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -251,12 +252,16 @@ def export_policy(source: str | Path, out_dir: str | Path, onnx: bool | None = N
     with torch.no_grad():
         feeds = [tuple(inputs[n][i:i + 1] for n in onboard.input_names) for i in range(rows)]
         diffs["module"] = _max_diff(torch.cat([onboard(*f) for f in feeds]), reference)
-        traced = torch.jit.trace(onboard, _example(onboard, inputs), check_trace=False)
+        with warnings.catch_warnings():  # the input-shape checks are constant in the trace
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            traced = torch.jit.trace(onboard, _example(onboard, inputs), check_trace=False)
         traced = torch.jit.freeze(traced)
         ts_path = out / TORCHSCRIPT_FILE
         traced.save(str(ts_path))
         loaded = torch.jit.load(str(ts_path))
         diffs["torchscript"] = _max_diff(torch.cat([loaded(*f) for f in feeds]), reference)
+        batch = tuple(inputs[n] for n in onboard.input_names)
+        diffs["torchscript_batch"] = _max_diff(loaded(*batch), reference)
     files = {"torchscript": TORCHSCRIPT_FILE}
     want_onnx = onnx_available() if onnx is None else onnx
     if want_onnx:
@@ -268,8 +273,9 @@ def export_policy(source: str | Path, out_dir: str | Path, onnx: bool | None = N
         session = onnx_session(onnx_path)
         got = [session.run([ACTION], {n: t.numpy() for n, t in zip(onboard.input_names, f)})[0]
                for f in feeds]
-        diffs["onnx"] = _max_diff(torch.as_tensor(
-            __import__("numpy").concatenate(got)), reference)
+        diffs["onnx"] = _max_diff(torch.as_tensor(np.concatenate(got)), reference)
+        got = session.run([ACTION], {n: t.numpy() for n, t in zip(onboard.input_names, batch)})
+        diffs["onnx_batch"] = _max_diff(torch.as_tensor(got[0]), reference)
         files["onnx"] = ONNX_FILE
     shapes = {"observation": [1, sizes["observation"]]}
     if onboard.uses_history:
@@ -298,6 +304,10 @@ def _export_onnx(onboard: OnboardActor, example: tuple[torch.Tensor, ...], path:
     # The TorchScript-based exporter: the dynamo one needs onnxscript, which is not a dependency.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        # its LSTM warns of batch sizes other than 1; the window has no padding here, and the
+        # parity check runs every row, one by one and as one batch
+        warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size")
         torch.onnx.export(onboard, example, str(path), input_names=onboard.input_names,
                           output_names=[ACTION], dynamo=False, opset_version=17,
                           dynamic_axes={n: {0: "batch"} for n in onboard.input_names + [ACTION]})
