@@ -145,7 +145,7 @@ def test_estimate_follows_the_reported_motion(scripted_fleet):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("mode=onboard", "mode='onboard'"),
+    ("mode=swarm", "mode='swarm'"),
     ("stale_after_s=0", "stale_after_s=0"),
     ("system_id=1", "system_id=1"),
     ("estimator.accel_std=-1", "accel_std=-1"),

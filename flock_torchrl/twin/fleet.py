@@ -23,6 +23,11 @@ The episode ends when no UAV flies or after `max_steps` steps. With `out_dir` th
 `trajectory/` (a `TensorDict.memmap` `[1, T + 1]` with `rollout.STATE_KEYS`, task units),
 `metrics.json` (`metrics.evaluate_metrics` of that trajectory), `summary.json` and `events.jsonl`.
 Undecodable datagrams are logged (`malformed_packet`) and ignored.
+
+With `onboard_policy` (a `flock-export` folder) the fleet runs in onboard mode (onboard.py):
+each UAV decides its own velocity every task step with the exported actor, from its own state
+and the other UAVs' states the twin relays (`flock-twin mode=onboard`), and set-points from the
+twin are rejected (`rejected_setpoint`).
 """
 
 from __future__ import annotations
@@ -48,7 +53,9 @@ from flock_torchrl.rollout import STATE_KEYS, layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.config import load_config
 from flock_torchrl.twin.events import EventLog
-from flock_torchrl.twin.protocol import Encoder, UAV_COMPONENT, decode_datagram, setpoint_problem
+from flock_torchrl.twin.onboard import OnboardPilot, load_onboard_actor
+from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, UAV_COMPONENT,
+                                         Encoder, decode_datagram, setpoint_problem)
 from flock_torchrl.twin.scale import TwinScale, enu_to_ned, finite_positive, require
 from flock_torchrl.twin.vehicle import Multicopter, VehicleConfig
 
@@ -85,6 +92,10 @@ class FleetConfig:
     linger_s: float = 0.5  # keep serving this long after the episode ends
     max_lag_s: float = 0.1  # behind real time by more than this: pause the simulation instead
     out_dir: str | None = None  # where trajectory/, metrics.json, summary.json go
+    onboard_policy: str | None = None  # a flock-export folder: each UAV runs that actor
+    onboard_runtime: str = "onnx"  # onnx | torchscript
+    neighbour_timeout_s: float = 0.3  # onboard: no relayed state for this long, no decision
+    altitude_gain: float = 1.0  # onboard: vertical velocity (m/s) per metre of altitude error
     scale: TwinScale = field(default_factory=TwinScale)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
 
@@ -121,6 +132,13 @@ class FleetConfig:
                 f"[0, {self.n_agents - 1}]")
         require(isinstance(self.silent_after_s, (int, float)) and self.silent_after_s >= 0,
                 f"fleet.silent_after_s={self.silent_after_s!r} must be >= 0")
+        require(self.onboard_policy is None or (isinstance(self.onboard_policy, str)
+                                                and self.onboard_policy != ""),
+                f"fleet.onboard_policy={self.onboard_policy!r} must be null or a folder")
+        require(self.onboard_runtime in ("onnx", "torchscript"),
+                f"fleet.onboard_runtime={self.onboard_runtime!r} must be onnx or torchscript")
+        for name in ("neighbour_timeout_s", "altitude_gain"):
+            finite_positive(f"fleet.{name}", getattr(self, name))
 
     def task(self) -> TaskConfig:
         return TaskConfig().replace(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
@@ -187,6 +205,15 @@ class Fleet:
         self.headings = np.full(cfg.n_agents, heading)
         self.has_collided = np.zeros(cfg.n_agents, dtype=bool)
         self.stop_requested = False
+        self.pilots: list[OnboardPilot] = []
+        if cfg.onboard_policy is not None:
+            actor = load_onboard_actor(cfg.onboard_policy, cfg.onboard_runtime, self.task)
+            self.pilots = [OnboardPilot(i, actor, self.task, layout, heading,
+                                        cfg.neighbour_timeout_s) for i in range(cfg.n_agents)]
+            # the first call of a runtime is slow: not in flight
+            self.pilots[0].act(torch.zeros(1, actor.manifest["sizes"]["observation"]))
+            self.pilots[0].history.clear()
+        self.system_index = {u.system_id: u.index for u in self.uavs}
 
     @property
     def ports(self) -> list[int]:
@@ -213,8 +240,12 @@ class Fleet:
 
     def _handle(self, uav: FleetUAV, message) -> None:
         kind = message.get_type()
-        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+        if self.pilots and kind in ("LOCAL_POSITION_NED", "HEARTBEAT"):
+            self._relayed(uav, message)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             problem = setpoint_problem(message, uav.system_id)
+            if problem is None and self.pilots:
+                problem = "onboard mode: the UAV decides itself"
             if problem is not None:
                 self.events.log("rejected_setpoint", uav=uav.index, reason=problem)
             elif uav.setpoint_stamp - CLOCK_RESET_MS < message.time_boot_ms <= uav.setpoint_stamp:
@@ -229,6 +260,51 @@ class Fleet:
                 uav.setpoint_time = self.clock
         elif kind == "TIMESYNC" and message.tc1 == 0:
             self._send(uav, uav.encoder.timesync(int(self.boot_time() * 1e9), message.ts1))
+
+    def _relayed(self, uav: FleetUAV, message) -> None:
+        """A state of another UAV relayed by the twin (onboard mode)."""
+        source = self.system_index.get(message.get_srcSystem())
+        if source is None:  # the twin's own HEARTBEAT carries nothing to take
+            if message.get_type() != "HEARTBEAT":
+                self.events.log("rejected_relay", uav=uav.index, kind=message.get_type(),
+                                system_id=message.get_srcSystem(), reason="not a fleet UAV")
+            return
+        if message.get_srcComponent() != TWIN_COMPONENT:
+            self.events.log("rejected_relay", uav=uav.index, kind=message.get_type(),
+                            system_id=message.get_srcSystem(),
+                            reason=f"component {message.get_srcComponent()} is not the twin's")
+            return
+        pilot = self.pilots[uav.index]
+        if message.get_type() == "HEARTBEAT":
+            status = MAV_STATE_TO_STATUS.get(message.system_status)
+            problem = (f"system_status {message.system_status}" if status is None else
+                       pilot.relayed(source, self.clock, -1, status=status))
+        else:
+            values = np.array([message.x, message.y, message.z, message.vx, message.vy,
+                               message.vz])
+            if not np.isfinite(values).all():
+                problem = "non-finite state"
+            else:
+                problem = pilot.relayed(source, self.clock, message.time_boot_ms,
+                                        self.scale.ned_to_task(values[:3]),
+                                        self.scale.ned_vel_to_task(values[3:]))
+        if problem is not None:
+            self.events.log("rejected_relay", uav=uav.index, system_id=message.get_srcSystem(),
+                            kind=message.get_type(), reason=problem)
+
+    def _onboard_decisions(self) -> None:
+        """Each flying UAV's own decision for the coming task step (onboard mode)."""
+        state = self.true_state()
+        for uav, pilot in zip(self.uavs, self.pilots):
+            if uav.status != dyn.FLYING:
+                continue
+            velocity = pilot.decide(self.clock, state["pos"][uav.index], state["vel"][uav.index])
+            if velocity is None:  # no recent relay: no command, the failsafe takes over
+                continue
+            vel_ned = self.scale.task_vel_to_ned(velocity)
+            down = enu_to_ned(uav.vehicle.position)[2]
+            vel_ned[2] = self.cfg.altitude_gain * (-self.scale.altitude_m - down)
+            uav.setpoint_ned, uav.setpoint_time = vel_ned, self.clock
 
     def boot_time(self) -> float:
         """Seconds of the UAVs' own clock: simulated time plus the pauses, i.e. the wall time
@@ -362,6 +438,8 @@ class Fleet:
             self.clock = tick * physics_dt
             if end_tick is None and tick % ticks_per_step == 0:
                 self._apply_task_rules()
+                if self.pilots:
+                    self._onboard_decisions()
                 steps = len(self.records) - 1
                 if steps >= self.task.max_steps or all(u.status != dyn.FLYING for u in self.uavs):
                     end_tick = tick + round(cfg.linger_s / physics_dt)
@@ -387,6 +465,8 @@ class Fleet:
                    "real_time_factor": self.clock / wall if wall > 0 else None,
                    "max_lag_s": self.max_lag_s, "paused_s": self.paused_s, "final_status": [u.status for u in self.uavs],
                    "events": dict(self.events.counts)}
+        if self.pilots:
+            summary["onboard"] = [p.summary() for p in self.pilots]
         traj = self.trajectory()
         summary["metrics"] = evaluate_metrics(traj, self.task)
         if self.cfg.out_dir:
@@ -394,6 +474,11 @@ class Fleet:
             out.mkdir(parents=True, exist_ok=True)
             traj.memmap(out / "trajectory")
             (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=1))
+            if self.pilots:  # every onboard decision: what the UAV observed and did
+                with open(out / "onboard.jsonl", "w") as f:
+                    for record in sorted((r for p in self.pilots for r in p.records),
+                                         key=lambda r: (r["clock"], r["uav"])):
+                        f.write(json.dumps(record) + "\n")
             (out / "summary.json").write_text(json.dumps(
                 {**summary, "config": asdict(self.cfg)}, indent=1, default=str))
         self.events.log("finished", **{k: v for k, v in summary.items() if k != "metrics"})

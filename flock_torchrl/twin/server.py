@@ -5,7 +5,10 @@ in `central` mode, flies the fleet with a policy: every control step (the task's
 the mirror to the estimated state (`reset(td, set_state=True, set_motion=True)`), runs the
 policy on the mirror's observation, turns each action into a velocity with the task's motion
 rule and sends it as a SET_POSITION_TARGET_LOCAL_NED to the address the UAV's telemetry came
-from. `monitor` mode estimates and mirrors but sends no set-point.
+from. `monitor` mode estimates and mirrors but sends no set-point. In `onboard` mode the UAVs
+decide for themselves with an exported actor (onboard.py): every control step the twin relays
+to each flying UAV its estimates of the other UAVs (HEARTBEAT with the status and
+LOCAL_POSITION_NED, packed with their system ids and the twin's component id, one datagram).
 
 Safety: a UAV whose newest sample is older than `stale_after_s` is stale and gets no set-point
 (the fleet's failsafe then holds it); in the mirror it sits at its last estimate with zero
@@ -46,7 +49,7 @@ from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, En
                                          decode_datagram)
 from flock_torchrl.twin.scale import TwinScale, finite_positive, require
 
-MODES = ("central", "monitor")
+MODES = ("central", "monitor", "onboard")
 MAX_DATAGRAM = 65535
 CLOCK_RESET_S = 2.0  # a sample this much older than the newest means the fleet restarted
 SUMMARY_EVERY_TICKS = 20  # summary.json is rewritten this often, and at the end
@@ -64,7 +67,8 @@ class TwinConfig:
     ports: list[int] = field(default_factory=list)  # explicit ports per UAV (overrides base)
     system_id_base: int = 1  # UAV i is MAVLink system system_id_base + i
     system_id: int = 255  # the twin's own MAVLink system id (a ground station's usual one)
-    mode: str = "central"  # central: command every UAV; monitor: estimate and mirror only
+    mode: str = "central"  # central: command every UAV; monitor: estimate and mirror only;
+    # onboard: relay the other UAVs' estimates to each UAV, which runs its own exported actor
     policy: str = "apf_spread"  # a registered controller name or a trained run / policy.pt
     stale_after_s: float = 0.3  # newest sample older than this: stale, no set-point
     desync_innovation: float = 0.05  # task units: innovation above this ...
@@ -135,6 +139,7 @@ class TwinUAV:
         self.desync = False
         self.samples = 0
         self.commands = 0
+        self.relays = 0  # onboard mode: datagrams of the others' states sent to it
         self.max_command_age_s = 0.0
         self.innovations: list[float] = []
         self.model_errors: list[float] = []
@@ -177,6 +182,8 @@ class TwinServer:
             self.uavs.append(uav)
             self.selector.register(sock, selectors.EVENT_READ, uav)
         self.encoder = Encoder(cfg.system_id, TWIN_COMPONENT)
+        # onboard mode: the other UAVs' estimates go out under their system ids
+        self.relay_encoders = [Encoder(u.system_id, TWIN_COMPONENT) for u in self.uavs]
         self.start = time.monotonic()
         self.ticks: list[dict[str, Any]] = []
         self._ticks_file = None
@@ -346,6 +353,8 @@ class TwinServer:
                 "status": [u.status for u in self.uavs], "commanded": [],
                 "pos": state.get(("agents", "pos"))[0].tolist(),
                 "vel": state.get(("agents", "vel"))[0].tolist()}
+        if self.cfg.mode == "onboard":
+            self._relay(state, tick)
         if self.policy is None:
             return self._keep(tick)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -376,6 +385,32 @@ class TwinServer:
             uav.predicted_pos = predicted_pos[uav.index]
             tick["commanded"].append(uav.index)
         return self._keep(tick)
+
+    def _relay(self, state: TensorDict, tick: dict[str, Any]) -> None:
+        """Onboard mode: send each flying UAV the twin's estimates of the others."""
+        pos = state.get(("agents", "pos"))[0].double().numpy()
+        vel = state.get(("agents", "vel"))[0].double().numpy()
+        stamp = int(self.now() * 1e3) + 1
+        parts = {}
+        for uav in self.uavs:
+            if uav.track.time is None:  # never heard: nothing to tell
+                continue
+            if not uav.stale and np.linalg.norm(vel[uav.index]) > 1e-3:
+                uav.heading = math.atan2(vel[uav.index, 1], vel[uav.index, 0])
+            pos_ned = self.scale.task_to_ned(pos[uav.index])
+            encoder = self.relay_encoders[uav.index]
+            parts[uav.index] = (encoder.uav_heartbeat(uav.status, uav.stale)
+                                + encoder.local_position(stamp, pos_ned,
+                                                         self.scale.task_vel_to_ned(vel[uav.index])))
+        tick["relayed"] = []
+        for uav in self.uavs:
+            if uav.status != dyn.FLYING or uav.fleet_addr is None:
+                continue
+            data = b"".join(part for j, part in parts.items() if j != uav.index)
+            if data:
+                self._send(uav, data)
+                uav.relays += 1
+                tick["relayed"].append(uav.index)
 
     def _keep(self, tick: dict[str, Any]) -> dict[str, Any]:
         self.ticks.append(tick)
@@ -429,7 +464,7 @@ class TwinServer:
 
         return {"mode": self.cfg.mode, "policy": self.cfg.policy, "run_s": self.now(),
                 "ticks": len(self.ticks), "events": dict(self.events.counts),
-                "uavs": [{"samples": u.samples, "commands": u.commands,
+                "uavs": [{"samples": u.samples, "commands": u.commands, "relays": u.relays,
                           "max_command_age_s": u.max_command_age_s,
                           "innovation": stats(u.innovations),
                           "model_error": stats(u.model_errors), "status": u.status,

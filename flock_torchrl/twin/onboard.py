@@ -1,0 +1,181 @@
+"""Onboard mode: each UAV runs the exported actor (export.py) on its own observation.
+
+The twin (`flock-twin mode=onboard`) sends no set-points. Every control step it relays to each
+UAV what the UAV cannot sense itself: the twin's estimate of every other UAV it has heard, in
+one datagram, as the MAVLink messages that UAV itself would send, packed with that UAV's system
+id and the twin's component id (ONBOARD_COMPUTER, so a relayed state is never mistaken for an
+autopilot's own):
+
+- HEARTBEAT: `system_status` ACTIVE / STANDBY / FLIGHT_TERMINATION (flying / arrived /
+  collided), as the twin last heard it;
+- LOCAL_POSITION_NED: the estimate predicted to the twin's present (a stale UAV: its last
+  estimate, at rest), `time_boot_ms` the twin's clock.
+
+`OnboardPilot` is the UAV's side. It knows the scene from the layout (target and obstacles),
+its own position and velocity from its own state, its heading from its own last command, and
+keeps the newest relayed state of each other UAV. Every task step it builds its observation
+with `dynamics.observation_blocks` exactly as FlockingEnv does for it (nearest flying
+neighbours among all N UAVs, those not relayed within `neighbour_timeout_s` counted absent),
+appends s_c to its window of the last `history_length` steps (zeros before the first), runs
+the actor and turns the action into a velocity with the task's motion rule. Without a relay
+datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
+autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point.
+Relayed positions are advanced by their velocity over the time since the datagram arrived.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from flock_torchrl import dynamics as dyn
+from flock_torchrl.task import TaskConfig
+from flock_torchrl.twin.export import load_exported
+from flock_torchrl.twin.scale import TwinConfigError
+
+CLOCK_RESET_MS = 1000  # a relayed state this much older than the newest: the twin restarted
+
+
+@dataclass
+class Neighbour:
+    pos: np.ndarray  # task units
+    vel: np.ndarray  # task units / s
+    status: int
+    stamp_ms: int  # the twin's clock
+    received: float  # the UAV's clock, s
+
+
+class OnboardPilot:
+    """One UAV's onboard decision maker (see the module docstring)."""
+
+    def __init__(self, index: int, actor, task: TaskConfig, layout, heading: float,
+                 neighbour_timeout_s: float):
+        self.index, self.actor, self.task = index, actor, task
+        self.neighbour_timeout_s = neighbour_timeout_s
+        self.target = layout["target_pos"].unsqueeze(0).float()
+        self.obstacle_pos = layout["obstacle_pos"].unsqueeze(0).float()
+        self.obstacle_radius = layout["obstacle_radius"].unsqueeze(0).float()
+        self.heading = heading
+        self.neighbours: dict[int, Neighbour] = {}  # UAV index -> newest relayed state
+        self.last_relay: float | None = None
+        self.uses_history = "neighbour_history" in actor.manifest["inputs"]
+        self.history: deque[torch.Tensor] = deque(maxlen=actor.manifest["history_length"])
+        self.decisions = 0
+        self.decision_s: list[float] = []  # observation + actor + motion rule, per decision
+        self.records: list[dict] = []  # per decision: clock, observation, window, action
+
+    def relayed(self, index: int, received: float, stamp_ms: int, pos=None, vel=None,
+                status: int | None = None) -> str | None:
+        """Take part of a relayed state of UAV `index`; returns a problem, or None."""
+        if index == self.index:
+            return f"relayed state of the UAV itself (index {index})"
+        old = self.neighbours.get(index)
+        if pos is None:  # HEARTBEAT: the status only
+            if old is not None:
+                old.status = status
+            else:
+                self.neighbours[index] = Neighbour(np.zeros(2), np.zeros(2), status, -1,
+                                                   -math.inf)
+            return None
+        if old is not None and old.stamp_ms - CLOCK_RESET_MS < stamp_ms <= old.stamp_ms:
+            return f"out of order: stamp {stamp_ms} ms <= newest {old.stamp_ms} ms"
+        self.neighbours[index] = Neighbour(
+            np.asarray(pos, float), np.asarray(vel, float),
+            old.status if old is not None else dyn.FLYING, stamp_ms, received)
+        self.last_relay = received
+        return None
+
+    def informed(self, now: float) -> bool:
+        """Has the UAV a recent enough picture of the others to decide?"""
+        if self.task.n_agents == 1:
+            return True
+        return self.last_relay is not None and now - self.last_relay <= self.neighbour_timeout_s
+
+    def observation(self, now: float, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor:
+        """The UAV's observation `[1, 47]` from its own state and the relayed ones."""
+        n = self.task.n_agents
+        all_pos, all_vel = np.zeros((n, 2)), np.zeros((n, 2))
+        flying = np.zeros(n, dtype=bool)
+        all_pos[self.index], all_vel[self.index], flying[self.index] = pos, vel, True
+        for j, nb in self.neighbours.items():
+            age = now - nb.received
+            if age <= self.neighbour_timeout_s and nb.status == dyn.FLYING:
+                all_pos[j], all_vel[j], flying[j] = nb.pos + nb.vel * age, nb.vel, True
+        return self.observation_of(all_pos, all_vel, flying)
+
+    def observation_of(self, pos: np.ndarray, vel: np.ndarray,
+                       flying: np.ndarray) -> torch.Tensor:
+        """FlockingEnv's observation of this UAV given every UAV's state `[N, 2]` and flags."""
+        task = self.task
+        p = torch.as_tensor(pos, dtype=torch.float32).unsqueeze(0)
+        v = torch.as_tensor(vel, dtype=torch.float32).unsqueeze(0)
+        heading = torch.zeros(1, task.n_agents)
+        heading[0, self.index] = self.heading
+        distance = dyn.pairwise_distance(p)
+        selected = dyn.nearest_flying(distance, torch.as_tensor(flying).unsqueeze(0),
+                                      max(task.k_neighbours, task.k_observed_neighbours))
+        observed = dyn.first_neighbours(selected, task.k_observed_neighbours)
+        surface = dyn.obstacle_surface_distance(p, self.obstacle_pos, self.obstacle_radius)
+        blocks = dyn.observation_blocks(task, p, v, heading, self.target, self.obstacle_pos,
+                                        self.obstacle_radius, observed, surface)
+        return blocks["observation"][0, self.index:self.index + 1].clone()
+
+    def decide(self, now: float, pos: np.ndarray, vel: np.ndarray) -> np.ndarray | None:
+        """The velocity (task units/s, `[2]`) for this step, or None when not informed."""
+        if not self.informed(now):
+            return None
+        t0 = time.perf_counter()
+        obs = self.observation(now, pos, vel)
+        action = self.act(obs)
+        self.records.append({"uav": self.index, "clock": round(now, 4),
+                             "observation": obs[0].tolist(), "window": self.window[0].tolist(),
+                             "action": action[0].tolist()})
+        task = self.task
+        heading = torch.tensor([[self.heading]])
+        if task.action_mode == "heading":
+            velocity, new_heading = dyn.heading_mode_velocity(
+                action.view(1, 1, 2), heading, task.v_min, task.v_max, task.theta_max)
+        else:
+            velocity, new_heading = dyn.force_mode_velocity(
+                action.view(1, 1, 2), torch.as_tensor(vel, dtype=torch.float32).view(1, 1, 2),
+                heading, task.max_accel, task.v_min, task.v_max, task.dt)
+        self.heading = float(new_heading[0, 0])
+        self.decisions += 1
+        self.decision_s.append(time.perf_counter() - t0)
+        return velocity[0, 0].double().numpy()
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's action `[1, 2]` on `obs`, with the neighbour window advanced by one."""
+        sizes = self.actor.manifest["sizes"]
+        s_c = obs[:, sizes["obs_target"]:sizes["obs_target"] + sizes["obs_neighbours"]]
+        self.history.append(s_c)
+        frames = list(self.history)
+        pad = [torch.zeros_like(s_c)] * (self.history.maxlen - len(frames))
+        window = torch.stack(pad + frames, dim=1)
+        self.window = window
+        return self.actor(obs, window) if self.uses_history else self.actor(obs)
+
+    def summary(self) -> dict:
+        ms = sorted(1e3 * s for s in self.decision_s)
+        return {"decisions": self.decisions,
+                "decision_ms_median": ms[len(ms) // 2] if ms else None,
+                "decision_ms_max": ms[-1] if ms else None}
+
+
+def load_onboard_actor(path: str, runtime: str, task: TaskConfig):
+    """The exported actor of `path` (a flock-export folder) for `task`'s observation sizes."""
+    try:
+        actor = load_exported(path, runtime, threads=1)
+    except (FileNotFoundError, ValueError) as error:
+        raise TwinConfigError(f"fleet.onboard_policy={path!r}: {error}") from error
+    expected = dyn.observation_sizes(task)
+    if actor.manifest["sizes"] != expected:
+        raise TwinConfigError(f"fleet.onboard_policy={path!r} was exported for observation "
+                              f"sizes {actor.manifest['sizes']}, the fleet's task has {expected}")
+    return actor
+
