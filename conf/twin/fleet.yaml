@@ -20,6 +20,10 @@ silent_after_s: .inf     # ... after this many seconds of the fleet's clock
 linger_s: 0.5            # keep serving this long after the episode ends
 max_lag_s: 0.1           # behind real time by more than this: the simulation pauses instead of catching up
 out_dir: null            # trajectory/, metrics.json, summary.json, events.jsonl (null: nothing written)
+onboard_policy: null     # a flock-export folder: onboard mode, each UAV runs that actor (twin: mode=onboard)
+onboard_runtime: onnx    # onnx | torchscript
+neighbour_timeout_s: 0.3 # onboard: no relayed state of the others for this long, no decision (the failsafe holds)
+altitude_gain: 1.0       # onboard: vertical velocity (m/s) per metre of altitude error
 scale:                   # task units <-> metres and seconds (flock_torchrl/twin/scale.py)
   metres_per_unit: 5.0   # one task unit in metres: the area is 10 m x 10 m, v_max 1.5 m/s
   seconds_per_unit: 1.0  # one task second in seconds

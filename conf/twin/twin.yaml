@@ -8,7 +8,8 @@ base_port: 14540         # UAV i's telemetry arrives at base_port + i; 0: any fr
 ports: []                # explicit ports per UAV, overriding base_port
 system_id_base: 1        # MAVLink system id of UAV 0 (telemetry from another id is logged, ignored)
 system_id: 255           # the twin's own MAVLink system id
-mode: central            # central: compute and send every UAV's set-point; monitor: estimate only
+mode: central            # central: compute and send every UAV's set-point; monitor: estimate only;
+                         # onboard: relay the others' estimates to each UAV, which runs its exported actor
 policy: apf_spread       # a registered controller (greedy, apf_tight, apf_spread, olfati_saber) or a trained run/policy.pt
 stale_after_s: 0.3       # newest sample older than this: the UAV is stale and gets no set-point
 desync_innovation: 0.05  # task units: a position innovation above this ...

@@ -2,7 +2,9 @@
 
 One UAV, batch 1: the original actor (a `TensorDictSequential` on a tensordict), the plain
 `OnboardActor` it exports as, its TorchScript file and, when onnxruntime is installed, its ONNX
-file in onnxruntime. Every subject gets the same real FlockingEnv observations (a different one
+file in onnxruntime, and the whole onboard step of onboard mode (`OnboardPilot.decide`: the
+observation built from every UAV's state with `dynamics.observation_blocks`, the neighbour
+window, the ONNX actor, the motion rule). Every subject gets the same real FlockingEnv observations (a different one
 per call, cycling). After `--warmup` calls each, `--repeats` rounds of `--calls` calls per
 subject are timed interleaved (A, B, C, ... per round), each call on its own clock; the figures
 are the median and p99 of all timed calls, and ratios against the original actor measured in
@@ -71,7 +73,28 @@ def _subjects(policy, inputs: dict[str, torch.Tensor], out_dir: str, threads: in
         names = result.manifest["inputs"]
         feeds = [{n: t.numpy() for n, t in zip(names, row)} for row in rows]
         subjects["ONNX Runtime"] = lambda i: session.run([ACTION], feeds[i % len(feeds)])[0]
+        subjects["onboard step (ONNX)"] = _onboard_step(trained, out_dir, inputs)
     return subjects, result
+
+
+def _onboard_step(trained, out_dir: str, inputs: dict[str, torch.Tensor]):
+    """`OnboardPilot.decide` of UAV 0 on the recorded states of every UAV (episode 0)."""
+    from flock_torchrl.twin.onboard import Neighbour, OnboardPilot, load_onboard_actor
+
+    task = trained.config.env.task_config()
+    actor = load_onboard_actor(out_dir, "onnx", task)
+    pilot = OnboardPilot(0, actor, task, inputs["layout"], 0.0, 1e9)
+    pilot.last_relay = 0.0
+    states = [s.double().numpy() for s in inputs["states"]]  # [N, 4]: pos, vel per step
+    relayed = [{j: Neighbour(s[j, :2], s[j, 2:], 0, 0, 0.0) for j in range(1, task.n_agents)}
+               for s in states]
+
+    def decide(i):
+        pilot.neighbours = relayed[i % len(states)]
+        pilot.records.clear()
+        state = states[i % len(states)]
+        return pilot.decide(0.0, state[0, :2], state[0, 2:])
+    return decide
 
 
 def run_export(args) -> dict:

@@ -169,7 +169,8 @@ class ExportResult:
 def real_observations(policy: TrainedPolicy, steps: int = 20, seed: int = 0,
                       num_envs: int = 2) -> dict[str, torch.Tensor]:
     """Per-UAV inputs `[S, ...]` from FlockingEnv episodes flown by the policy itself (with
-    the neighbour window), for comparing exported and original actions."""
+    the neighbour window), for comparing exported and original actions; also `states`
+    `[steps, N, 4]` (pos, vel of every UAV of episode 0) and its `layout` (a reset tensordict)."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
     from flock_torchrl.envs import FlockingEnv, with_neighbour_history
@@ -178,16 +179,21 @@ def real_observations(policy: TrainedPolicy, steps: int = 20, seed: int = 0,
     task = policy.config.env.task_config()
     env = with_neighbour_history(FlockingEnv(num_envs=num_envs, task=task),
                                  policy.history_length)
-    rows = {"observation": [], NEIGHBOUR_HISTORY[-1]: [], ACTION: []}
+    rows = {"observation": [], NEIGHBOUR_HISTORY[-1]: [], ACTION: [], "states": []}
+    layouts = layouts_td(task, num_envs, seed)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset(layouts_td(task, num_envs, seed), set_state=True)
+        td = env.reset(layouts.clone(), set_state=True)
         for _ in range(steps):
             td = policy.module(td)
             rows["observation"].append(td.get(("agents", "observation")).flatten(0, 1))
             rows[NEIGHBOUR_HISTORY[-1]].append(td.get(NEIGHBOUR_HISTORY).flatten(0, 1))
             rows[ACTION].append(td.get(("agents", ACTION)).flatten(0, 1))
+            rows["states"].append(torch.cat([td.get(("agents", "pos"))[:1],
+                                             td.get(("agents", "vel"))[:1]], dim=-1))
             td = step_mdp(env.step(td), keep_other=True)
-    return {k: torch.cat(v) for k, v in rows.items()}
+    out = {k: torch.cat(v) for k, v in rows.items()}
+    out["layout"] = layouts[0]
+    return out
 
 
 def _original_actions(policy: TrainedPolicy, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
