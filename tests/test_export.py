@@ -105,7 +105,7 @@ def test_bench_export_smoke(tmp_path, capsys):
                         "5", "--obs-steps", "2", "--json", str(path)])
     printed = capsys.readouterr().out
     subjects = ["torch module", "plain module", "TorchScript"] + (
-        ["ONNX Runtime"] if onnx_available() else [])
+        ["ONNX Runtime", "onboard step (ONNX)"] if onnx_available() else [])
     for text in subjects + ["torch threads: 1", "onnxruntime intra-op threads: 1", "load avg"]:
         assert text in printed
     assert list(result["figures"]) == subjects
