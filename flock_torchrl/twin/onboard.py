@@ -14,7 +14,7 @@ autopilot's own):
 `OnboardPilot` is the UAV's side. It knows the scene from the layout (target and obstacles),
 its own position and velocity from its own state, its heading from its own last command, and
 keeps the newest relayed state of each other UAV. Every task step it builds its observation
-with `dynamics.observation_blocks` exactly as FlockingEnv does for it (nearest flying
+as FlockingEnv's `dynamics.observation_blocks` does for it (nearest flying
 neighbours among all N UAVs, those not relayed within `neighbour_timeout_s` counted absent),
 appends s_c to its window of the last `history_length` steps (zeros before the first), runs
 the actor and turns the action into a velocity with the task's motion rule. Without a relay
@@ -57,9 +57,9 @@ class OnboardPilot:
                  neighbour_timeout_s: float):
         self.index, self.actor, self.task = index, actor, task
         self.neighbour_timeout_s = neighbour_timeout_s
-        self.target = layout["target_pos"].unsqueeze(0).float()
-        self.obstacle_pos = layout["obstacle_pos"].unsqueeze(0).float()
-        self.obstacle_radius = layout["obstacle_radius"].unsqueeze(0).float()
+        self.target_np = layout["target_pos"].double().numpy()
+        self.obstacle_np = layout["obstacle_pos"].double().numpy().reshape(-1, 2)
+        self.radius_np = layout["obstacle_radius"].double().numpy().reshape(-1)
         self.heading = heading
         self.neighbours: dict[int, Neighbour] = {}  # UAV index -> newest relayed state
         self.last_relay: float | None = None
@@ -110,20 +110,34 @@ class OnboardPilot:
 
     def observation_of(self, pos: np.ndarray, vel: np.ndarray,
                        flying: np.ndarray) -> torch.Tensor:
-        """FlockingEnv's observation of this UAV given every UAV's state `[N, 2]` and flags."""
-        task = self.task
-        p = torch.as_tensor(pos, dtype=torch.float32).unsqueeze(0)
-        v = torch.as_tensor(vel, dtype=torch.float32).unsqueeze(0)
-        heading = torch.zeros(1, task.n_agents)
-        heading[0, self.index] = self.heading
-        distance = dyn.pairwise_distance(p)
-        selected = dyn.nearest_flying(distance, torch.as_tensor(flying).unsqueeze(0),
-                                      max(task.k_neighbours, task.k_observed_neighbours))
-        observed = dyn.first_neighbours(selected, task.k_observed_neighbours)
-        surface = dyn.obstacle_surface_distance(p, self.obstacle_pos, self.obstacle_radius)
-        blocks = dyn.observation_blocks(task, p, v, heading, self.target, self.obstacle_pos,
-                                        self.obstacle_radius, observed, surface)
-        return blocks["observation"][0, self.index:self.index + 1].clone()
+        """FlockingEnv's observation `[1, 47]` of this UAV given every UAV's state `[N, 2]` and
+        flying flags: `dynamics.observation_blocks` for one UAV, in numpy (a tenth of the
+        time of the batched torch code at batch 1; tests/test_twin_onboard.py compares them)."""
+        task, i = self.task, self.index
+        x, y = pos[i]
+        h = task.arena_half_size
+        heading = self.heading
+        target = [self.target_np[0] - x, self.target_np[1] - y, vel[i, 0], vel[i, 1],
+                  math.cos(heading), math.sin(heading), x + h, h - x, y + h, h - y]
+        k = task.k_observed_neighbours
+        neighbours = np.zeros((k, dyn.NEIGHBOUR_SLOT_SIZE))
+        distance = np.linalg.norm(pos - pos[i], axis=-1)
+        distance[i] = np.inf
+        distance[~flying] = np.inf
+        for slot, j in enumerate(np.argsort(distance, kind="stable")[:k]):
+            if np.isfinite(distance[j]):
+                neighbours[slot] = (pos[j, 0] - x, pos[j, 1] - y, vel[j, 0], vel[j, 1], 1.0)
+        obstacles = np.zeros((task.n_observed_obstacles, dyn.OBSTACLE_SLOT_SIZE))
+        if len(self.obstacle_np):
+            surface = np.linalg.norm(self.obstacle_np - pos[i], axis=-1) - self.radius_np
+            surface[surface > task.obstacle_sensing_range] = np.inf
+            for slot, m in enumerate(np.argsort(surface, kind="stable")
+                                     [:task.n_observed_obstacles]):
+                if np.isfinite(surface[m]):
+                    obstacles[slot] = (self.obstacle_np[m, 0] - x, self.obstacle_np[m, 1] - y,
+                                       self.radius_np[m], 1.0)
+        obs = np.concatenate([np.asarray(target), neighbours.ravel(), obstacles.ravel()])
+        return torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
 
     def decide(self, now: float, pos: np.ndarray, vel: np.ndarray) -> np.ndarray | None:
         """The velocity (task units/s, `[2]`) for this step, or None when not informed."""
