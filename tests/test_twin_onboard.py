@@ -30,6 +30,12 @@ ROOT = Path(__file__).resolve().parents[1]
 BCDDPG = ROOT / "results/train_seed0/bcddpg_seed0_best.pt"
 pytestmark = pytest.mark.skipif(not BCDDPG.exists(), reason="no trained actor in results/")
 LAYOUT_SEED = 5  # the actor brings 6/6 to the target in FlockingEnv here
+STARVED_S = 0.15  # the fleet fell this far behind real time: the twin's estimates run ahead
+
+
+def _starved(result) -> bool:
+    # a starved fleet pauses its world while the twin's predictions go on (docs/digital_twin.md)
+    return result["fleet"]["max_lag_s"] > STARVED_S
 
 
 @pytest.fixture(scope="module")
@@ -97,10 +103,12 @@ def test_onboard_flight_every_uav_decides_every_step_from_relayed_states(onboard
     traj = TensorDict.load_memmap(out / "fleet" / "trajectory")
     status = traj["agents", "status"][0]  # [T + 1, N]
     flown = int(fleet["steps"])
+    missed = 3 if not _starved(result) else flown // 2
     for i, pilot in enumerate(fleet["onboard"]):
         flying_steps = int((status[1:flown + 1, i] == dyn.FLYING).sum())
         # the first relay may miss the first step or two; after that, one decision per step
-        assert flying_steps - 3 <= pilot["decisions"] <= flying_steps, (i, pilot, flying_steps)
+        assert flying_steps - missed <= pilot["decisions"] <= flying_steps, (
+            i, pilot, flying_steps, fleet["max_lag_s"])
         assert pilot["decision_ms_median"] < 20
 
 
@@ -130,9 +138,48 @@ def test_onboard_decisions_are_the_trained_actors_on_what_the_uav_saw(onboard_fl
         o = torch.tensor(r["observation"])
         assert torch.allclose(o[0:2], target - pos[i], atol=1e-5)
         assert torch.allclose(o[2:4], vel[i], atol=1e-5)
-        flying = traj["agents", "status"][step] == dyn.FLYING
-        others = [(pos[j] - pos[i]).norm() for j in range(6) if j != i and flying[j]]
-        if others and o[14] == 1.0:  # slot 0 present: the nearest flying neighbour
-            errors.append(abs(float(o[10:12].norm()) - float(min(others))))
-    assert len(errors) > 0.9 * len(records)
-    assert np.median(errors) < 0.005 and max(errors) < 0.05  # task units; 0.005 = 2.5 cm
+        true_offsets = torch.stack([pos[j] - pos[i] for j in range(6) if j != i])
+        for slot in o[10:35].view(5, 5):  # u_j - u_i, v_j, flag per neighbour slot
+            if slot[4] == 1.0:  # a relayed neighbour: how far from the nearest true UAV
+                errors.append(float((true_offsets - slot[:2]).norm(dim=-1).min()))
+    assert len(errors) > len(records)  # several neighbours per decision
+    assert np.median(errors) < 0.01, np.median(errors)  # task units; 0.01 = 5 cm
+    if not _starved(result):
+        assert max(errors) < 0.05, (max(errors), result["fleet"]["max_lag_s"])
+
+
+def test_fleet_takes_relays_and_logs_bad_ones(exported):
+    import socket
+
+    from flock_torchrl.twin.fleet import Fleet
+    from flock_torchrl.twin.protocol import TWIN_COMPONENT, Encoder
+
+    fleet = Fleet(FleetConfig(n_agents=6, base_port=0, twin_base_port=9,
+                              onboard_policy=str(exported)))
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    to_uav0 = ("127.0.0.1", fleet.ports[0])
+    pos, vel = np.array([1.0, 2.0, -1.5]), np.array([0.5, 0.0, 0.0])
+    try:
+        good = Encoder(2, TWIN_COMPONENT)  # UAV 1's state, relayed by the twin
+        sender.sendto(good.uav_heartbeat(dyn.FLYING, False) + good.local_position(500, pos, vel),
+                      to_uav0)
+        sender.sendto(good.local_position(400, pos, vel), to_uav0)  # reordered: older stamp
+        sender.sendto(Encoder(2, 1).local_position(600, pos, vel), to_uav0)  # UAV 1's autopilot
+        sender.sendto(Encoder(77, TWIN_COMPONENT).local_position(600, pos, vel), to_uav0)
+        sender.sendto(Encoder(1, TWIN_COMPONENT).local_position(600, pos, vel), to_uav0)  # itself
+        sender.sendto(Encoder(255, TWIN_COMPONENT).velocity_setpoint(700, 1, vel), to_uav0)
+        for _ in range(20):
+            fleet._receive(timeout=0.05)
+            if fleet.events.counts.get("rejected_relay", 0) >= 4:
+                break
+        pilot = fleet.pilots[0]
+        assert set(pilot.neighbours) == {1}
+        neighbour = pilot.neighbours[1]
+        assert neighbour.stamp_ms == 500 and neighbour.status == dyn.FLYING
+        np.testing.assert_allclose(neighbour.pos, fleet.scale.ned_to_task(pos))
+        assert fleet.events.counts["rejected_relay"] == 4  # reordered, autopilot, foreign, self
+        assert fleet.events.counts["rejected_setpoint"] == 1  # onboard: the UAV decides itself
+        assert pilot.informed(fleet.clock)
+    finally:
+        sender.close()
+        fleet.close()

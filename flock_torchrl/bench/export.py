@@ -33,7 +33,7 @@ GOAL_S = 1e-3  # the issue's goal: <= 1 ms per UAV decision
 
 def _percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
 
 
 def _subjects(policy, inputs: dict[str, torch.Tensor], out_dir: str, threads: int) -> dict:

@@ -266,11 +266,11 @@ class Fleet:
         source = self.system_index.get(message.get_srcSystem())
         if source is None:  # the twin's own HEARTBEAT carries nothing to take
             if message.get_type() != "HEARTBEAT":
-                self.events.log("rejected_relay", uav=uav.index, kind=message.get_type(),
+                self.events.log("rejected_relay", uav=uav.index, message=message.get_type(),
                                 system_id=message.get_srcSystem(), reason="not a fleet UAV")
             return
         if message.get_srcComponent() != TWIN_COMPONENT:
-            self.events.log("rejected_relay", uav=uav.index, kind=message.get_type(),
+            self.events.log("rejected_relay", uav=uav.index, message=message.get_type(),
                             system_id=message.get_srcSystem(),
                             reason=f"component {message.get_srcComponent()} is not the twin's")
             return
@@ -290,7 +290,7 @@ class Fleet:
                                         self.scale.ned_vel_to_task(values[3:]))
         if problem is not None:
             self.events.log("rejected_relay", uav=uav.index, system_id=message.get_srcSystem(),
-                            kind=message.get_type(), reason=problem)
+                            message=message.get_type(), reason=problem)
 
     def _onboard_decisions(self) -> None:
         """Each flying UAV's own decision for the coming task step (onboard mode)."""
@@ -298,7 +298,8 @@ class Fleet:
         for uav, pilot in zip(self.uavs, self.pilots):
             if uav.status != dyn.FLYING:
                 continue
-            velocity = pilot.decide(self.clock, state["pos"][uav.index], state["vel"][uav.index])
+            velocity = pilot.decide(self.clock, state["pos"][uav.index], state["vel"][uav.index],
+                                    self.boot_time())
             if velocity is None:  # no recent relay: no command, the failsafe takes over
                 continue
             vel_ned = self.scale.task_vel_to_ned(velocity)
@@ -475,10 +476,10 @@ class Fleet:
             traj.memmap(out / "trajectory")
             (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=1))
             if self.pilots:  # every onboard decision: what the UAV observed and did
+                records = sorted((r for p in self.pilots for r in p.records),
+                                 key=lambda r: (r["clock"], r["uav"]))
                 with open(out / "onboard.jsonl", "w") as f:
-                    for record in sorted((r for p in self.pilots for r in p.records),
-                                         key=lambda r: (r["clock"], r["uav"])):
-                        f.write(json.dumps(record) + "\n")
+                    f.writelines(json.dumps(record) + "\n" for record in records)
             (out / "summary.json").write_text(json.dumps(
                 {**summary, "config": asdict(self.cfg)}, indent=1, default=str))
         self.events.log("finished", **{k: v for k, v in summary.items() if k != "metrics"})

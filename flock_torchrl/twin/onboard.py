@@ -9,7 +9,8 @@ autopilot's own):
 - HEARTBEAT: `system_status` ACTIVE / STANDBY / FLIGHT_TERMINATION (flying / arrived /
   collided), as the twin last heard it;
 - LOCAL_POSITION_NED: the estimate predicted to the twin's present (a stale UAV: its last
-  estimate, at rest), `time_boot_ms` the twin's clock.
+  estimate, at rest), `time_boot_ms` that present on the receiving UAV's own clock (the
+  twin's TIMESYNC offset of that UAV).
 
 `OnboardPilot` is the UAV's side. It knows the scene from the layout (target and obstacles),
 its own position and velocity from its own state, its heading from its own last command, and
@@ -20,7 +21,8 @@ appends s_c to its window of the last `history_length` steps (zeros before the f
 the actor and turns the action into a velocity with the task's motion rule. Without a relay
 datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
 autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point.
-Relayed positions are advanced by their velocity over the time since the datagram arrived.
+Relayed positions are moved by their velocity from their stamp to the UAV's present (back, when
+the twin's present ran ahead of a UAV whose clock lags), by at most `neighbour_timeout_s`.
 """
 
 from __future__ import annotations
@@ -46,8 +48,8 @@ class Neighbour:
     pos: np.ndarray  # task units
     vel: np.ndarray  # task units / s
     status: int
-    stamp_ms: int  # the twin's clock
-    received: float  # the UAV's clock, s
+    stamp_ms: int  # the time the state is for, on the UAV's own clock (time_boot_ms)
+    received: float  # the fleet's clock at arrival, s
 
 
 class OnboardPilot:
@@ -96,16 +98,20 @@ class OnboardPilot:
             return True
         return self.last_relay is not None and now - self.last_relay <= self.neighbour_timeout_s
 
-    def observation(self, now: float, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor:
-        """The UAV's observation `[1, 47]` from its own state and the relayed ones."""
+    def observation(self, now: float, pos: np.ndarray, vel: np.ndarray,
+                    boot_s: float | None = None) -> torch.Tensor:
+        """The UAV's observation `[1, 47]` from its own state and the relayed ones; `now` the
+        clock of `relayed`'s `received`, `boot_s` the UAV's own clock (of the stamps)."""
         n = self.task.n_agents
         all_pos, all_vel = np.zeros((n, 2)), np.zeros((n, 2))
         flying = np.zeros(n, dtype=bool)
         all_pos[self.index], all_vel[self.index], flying[self.index] = pos, vel, True
         for j, nb in self.neighbours.items():
-            age = now - nb.received
-            if age <= self.neighbour_timeout_s and nb.status == dyn.FLYING:
-                all_pos[j], all_vel[j], flying[j] = nb.pos + nb.vel * age, nb.vel, True
+            if now - nb.received <= self.neighbour_timeout_s and nb.status == dyn.FLYING:
+                limit = self.neighbour_timeout_s
+                ahead = 0.0 if boot_s is None else min(max(boot_s - nb.stamp_ms * 1e-3,
+                                                           -limit), limit)
+                all_pos[j], all_vel[j], flying[j] = nb.pos + nb.vel * ahead, nb.vel, True
         return self.observation_of(all_pos, all_vel, flying)
 
     def observation_of(self, pos: np.ndarray, vel: np.ndarray,
@@ -139,12 +145,13 @@ class OnboardPilot:
         obs = np.concatenate([np.asarray(target), neighbours.ravel(), obstacles.ravel()])
         return torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
 
-    def decide(self, now: float, pos: np.ndarray, vel: np.ndarray) -> np.ndarray | None:
+    def decide(self, now: float, pos: np.ndarray, vel: np.ndarray,
+               boot_s: float | None = None) -> np.ndarray | None:
         """The velocity (task units/s, `[2]`) for this step, or None when not informed."""
         if not self.informed(now):
             return None
         t0 = time.perf_counter()
-        obs = self.observation(now, pos, vel)
+        obs = self.observation(now, pos, vel, boot_s)
         action = self.act(obs)
         self.records.append({"uav": self.index, "clock": round(now, 4),
                              "observation": obs[0].tolist(), "window": self.window[0].tolist(),

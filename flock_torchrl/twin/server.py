@@ -140,6 +140,7 @@ class TwinUAV:
         self.samples = 0
         self.commands = 0
         self.relays = 0  # onboard mode: datagrams of the others' states sent to it
+        self.relay_stamp_ms = -1  # the newest stamp of those
         self.max_command_age_s = 0.0
         self.innovations: list[float] = []
         self.model_errors: list[float] = []
@@ -354,7 +355,7 @@ class TwinServer:
                 "pos": state.get(("agents", "pos"))[0].tolist(),
                 "vel": state.get(("agents", "vel"))[0].tolist()}
         if self.cfg.mode == "onboard":
-            self._relay(state, tick)
+            self._relay(state, tick, now)
         if self.policy is None:
             return self._keep(tick)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -386,27 +387,29 @@ class TwinServer:
             tick["commanded"].append(uav.index)
         return self._keep(tick)
 
-    def _relay(self, state: TensorDict, tick: dict[str, Any]) -> None:
-        """Onboard mode: send each flying UAV the twin's estimates of the others."""
+    def _relay(self, state: TensorDict, tick: dict[str, Any], now: float) -> None:
+        """Onboard mode: send each flying UAV the twin's estimates of the others (`state`,
+        predicted to `now`), stamped with `now` on that UAV's clock."""
         pos = state.get(("agents", "pos"))[0].double().numpy()
         vel = state.get(("agents", "vel"))[0].double().numpy()
-        stamp = int(self.now() * 1e3) + 1
-        parts = {}
-        for uav in self.uavs:
-            if uav.track.time is None:  # never heard: nothing to tell
-                continue
+        heard = [u for u in self.uavs if u.track.time is not None]  # never heard: nothing to tell
+        for uav in heard:
             if not uav.stale and np.linalg.norm(vel[uav.index]) > 1e-3:
                 uav.heading = math.atan2(vel[uav.index, 1], vel[uav.index, 0])
-            pos_ned = self.scale.task_to_ned(pos[uav.index])
-            encoder = self.relay_encoders[uav.index]
-            parts[uav.index] = (encoder.uav_heartbeat(uav.status, uav.stale)
-                                + encoder.local_position(stamp, pos_ned,
-                                                         self.scale.task_vel_to_ned(vel[uav.index])))
         tick["relayed"] = []
         for uav in self.uavs:
-            if uav.status != dyn.FLYING or uav.fleet_addr is None:
+            if uav.status != dyn.FLYING or uav.fleet_addr is None or uav.offset is None:
                 continue
-            data = b"".join(part for j, part in parts.items() if j != uav.index)
+            # the twin's present on the UAV's clock; kept increasing per UAV (a refined clock
+            # offset may step back a few ms), so the UAV can tell a reordered datagram
+            stamp = max(0, round((now + uav.offset) * 1e3), uav.relay_stamp_ms + 1)
+            uav.relay_stamp_ms = stamp
+            data = b"".join(
+                self.relay_encoders[j.index].uav_heartbeat(j.status, j.stale)
+                + self.relay_encoders[j.index].local_position(
+                    stamp, self.scale.task_to_ned(pos[j.index]),
+                    self.scale.task_vel_to_ned(vel[j.index]))
+                for j in heard if j is not uav)
             if data:
                 self._send(uav, data)
                 uav.relays += 1
