@@ -40,7 +40,7 @@ from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.export import load_exported
 from flock_torchrl.twin.scale import TwinConfigError
 
-CLOCK_RESET_MS = 1000  # a relayed state this much older than the newest: the twin restarted
+CLOCK_RESET_MS = 1000  # a relayed stamp this much older than the newest: a clock reset, taken
 
 
 @dataclass
