@@ -1,3 +1,4 @@
+import json
 import os
 import signal
 import subprocess
@@ -245,9 +246,15 @@ def test_periodic_evaluation_keeps_the_best_policy(tmp_path):
     assert best["frames"] == experiment.counters["best_eval_frames"]
 
 
-@pytest.mark.parametrize("name", ["bcddpg_seed0_best.pt", "ddpg_seed0_best.pt"])
+RESULTS = Path(__file__).resolve().parent.parent / "results"
+
+
+@pytest.mark.parametrize("name", ["train_seed0/bcddpg_seed0_best.pt",
+                                  "train_seed0/ddpg_seed0_best.pt",
+                                  *[f"train_r200/{a}_seed{s}_best.pt" for a in ("bcddpg", "ddpg")
+                                    for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
-    path = Path(__file__).resolve().parent.parent / "results" / "train_seed0" / name
+    path = RESULTS / name
     trained = load_trained_policy(path)
     task = trained.config.env.task_config().replace(crash_on_collision=True)
     layouts = layouts_td(task, 2, 2_000_000)
@@ -279,3 +286,15 @@ def test_training_with_two_collector_processes_runs_and_resumes(tmp_path):
     restore(resumed, tmp_path)
     assert resumed.train()["frames"] == 1024
     assert load_trained_policy(tmp_path).frames == 1024
+
+
+def test_flock_eval_reproduces_the_committed_bcddpg_figure(tmp_path):
+    """The protocol's M = 6 row of results/train_r200 from the committed actor alone."""
+    committed = json.loads((RESULTS / "train_r200" / "eval" / "metrics.json").read_text())
+    expected = committed["metrics"]["bcddpg_seed0"]["6"]
+    cfg = EvalConfig(policies=[str(RESULTS / "train_r200" / "bcddpg_seed0_best.pt")],
+                     n_obstacles=[6], episodes=committed["config"]["episodes"],
+                     scene_obstacles=6)
+    got = evaluate(cfg, tmp_path)["bcddpg_seed0"]["6"]
+    for metric in ("F1_arrival_rate", "F3_collision_rate", "F7_neighbour_distance"):
+        assert got[metric]["mean"] == pytest.approx(expected[metric]["mean"], abs=1e-6), metric

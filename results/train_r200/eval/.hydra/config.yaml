@@ -1,0 +1,26 @@
+policies:
+- results/train_r200/bcddpg_seed0_best.pt
+- results/train_r200/bcddpg_seed1_best.pt
+- results/train_r200/bcddpg_seed2_best.pt
+- results/train_r200/ddpg_seed0_best.pt
+- results/train_r200/ddpg_seed1_best.pt
+- results/train_r200/ddpg_seed2_best.pt
+- apf_tight
+- apf_spread
+n_obstacles:
+- 5
+- 6
+- 7
+- 8
+- 9
+- 10
+episodes: 500
+n_agents: 6
+seed: 1000000
+batch_size: 500
+device: cpu
+threads: 1
+task: {}
+scene_obstacles: 8
+scene_seed: 7
+save_trajectories: true

@@ -1,0 +1,1 @@
+- policies=[results/train_r200/bcddpg_seed0_best.pt,results/train_r200/bcddpg_seed1_best.pt,results/train_r200/bcddpg_seed2_best.pt,results/train_r200/ddpg_seed0_best.pt,results/train_r200/ddpg_seed1_best.pt,results/train_r200/ddpg_seed2_best.pt,apf_tight,apf_spread]
