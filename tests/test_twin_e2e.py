@@ -67,4 +67,9 @@ def test_clean_links_no_staleness_while_the_fleet_keeps_real_time(clean_flight):
         pytest.skip(f"the fleet fell {result['fleet']['max_lag_s']:.2f} s behind real time")
     assert "stale" not in result["twin"]["events"]
     assert "failsafe_hold" not in result["fleet"]["events"]
-    assert all(u["innovation"]["max"] < 0.05 for u in result["twin"]["uavs"])
+    # the estimator tracks: small on average; a sample delayed by the fleet's lag may be off by
+    # the distance flown meanwhile (v_max x lag, task units)
+    worst = 0.05 + TaskConfig().v_max * result["fleet"]["max_lag_s"]
+    for uav in result["twin"]["uavs"]:
+        assert uav["innovation"]["mean"] < 0.01, uav["innovation"]
+        assert uav["innovation"]["max"] < worst, (uav["innovation"], worst)
