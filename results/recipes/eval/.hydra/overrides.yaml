@@ -1,0 +1,1 @@
+- policies=[results/recipes/td3_seed0_best.pt,results/recipes/bcddpg_crash800k_seed0_best.pt]
