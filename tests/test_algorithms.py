@@ -7,7 +7,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictSequential
-from test_training import EASY, TINY, arrival_rate, assert_learns_the_easy_task, train_config
+from test_training import EASY, TINY, assert_learns_the_easy_task, train_config
 from torchrl.modules import AdditiveGaussianModule
 
 from flock_torchrl import CONF_DIR
@@ -17,7 +17,8 @@ from flock_torchrl.config import TrainConfigError, train_config_from_hydra
 from flock_torchrl.experiment import Experiment
 from flock_torchrl.models import NetworkConfig, make_critic, make_mlp_actor
 from flock_torchrl.models.central import CentralQ
-from flock_torchrl.rollout import layouts_td
+from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.rollout import fly_episodes, layouts_td
 
 ALGOS = [("td3", []), ("td3", ["algo.actor=mlp"]), ("maddpg", []), ("maddpg", ["algo.actor=mlp"]),
          ("ippo", []), ("ippo", ["algo.actor=mlp"]), ("mappo", [])]
@@ -41,8 +42,9 @@ def test_tiny_training_of_each_algorithm_writes_a_policy_that_flies(algo, extra,
     policy = load_trained_policy(tmp_path)
     assert policy.name == algo
     task = policy.config.env.task_config().replace(crash_on_collision=True)
-    rate = arrival_rate(policy.module, task, layouts_td(task, 4, 2_000_000))
-    assert 0.0 <= rate <= 1.0
+    env = with_neighbour_history(FlockingEnv(num_envs=4, task=task), policy.history_length)
+    traj = fly_episodes(env, policy.module, layouts_td(task, 4, 2_000_000))
+    assert traj.batch_size == (4, task.max_steps + 1)
 
 
 @pytest.mark.parametrize("algo", ["bcddpg", "ddpg", "td3", "maddpg", "ippo", "mappo"])

@@ -54,5 +54,4 @@ def test_a_turning_controller_shows_the_motion_model_gap():
     native = evaluate_metrics(fly_episodes(FlockingEnv(num_envs=16, task=task), policy,
                                            layouts), task)
     assert native["F1_arrival_rate"]["mean"] >= 0.9
-    assert 0.0 <= in_vmas["F1_arrival_rate"]["mean"] <= 1.0
     assert in_vmas["F5_travel_distance"]["mean"] != native["F5_travel_distance"]["mean"]

@@ -111,6 +111,14 @@ def build_config(config_class: type, values: dict[str, Any]):
     return config
 
 
+def scale_reward(transitions: TensorDictBase, factor: float) -> TensorDictBase:
+    """Multiply `("next", "agents", "reward")` by `factor` in place (what the critic sees)."""
+    if factor != 1.0:
+        key = ("next", "agents", "reward")
+        transitions.set(key, transitions.get(key) * factor)
+    return transitions
+
+
 def flatten_active_agents(batch: TensorDictBase, keys: list, next_keys: list) -> TensorDict:
     """Agent transitions `[K]` of the UAVs flying at the start of each step of `batch`.
 

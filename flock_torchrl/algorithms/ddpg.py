@@ -17,7 +17,8 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, EnvInfo,
-                                             TrainingHyperparameters, flatten_active_agents)
+                                             TrainingHyperparameters, flatten_active_agents,
+                                             scale_reward)
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
 from flock_torchrl.models.mlp import activation_class
 
@@ -128,10 +129,7 @@ class DDPG(Algorithm):
         keys = self._observation_keys
         flat = flatten_active_agents(batch, keys + ["action"],
                                      keys + ["reward", "done", "terminated"])
-        if self.config.reward_scale != 1.0:
-            reward = ("next", "agents", "reward")
-            flat.set(reward, flat.get(reward) * self.config.reward_scale)
-        return flat
+        return scale_reward(flat, self.config.reward_scale)
 
     def update(self, sample: TensorDictBase) -> dict[str, torch.Tensor]:
         losses = self.loss(sample)

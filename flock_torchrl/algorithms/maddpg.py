@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from tensordict import TensorDictBase
 
+from flock_torchrl.algorithms.common import scale_reward
 from flock_torchrl.algorithms.ddpg import DDPG, DDPGConfig
 from flock_torchrl.models import NetworkConfig
 from flock_torchrl.models.central import make_central_critic
@@ -41,7 +42,4 @@ class MADDPG(DDPG):
         out.set("agents", agents)
         out.set(("next", "agents"), steps.get(("next", "agents")).select(
             *keys, "reward", "done", "terminated"))
-        if self.config.reward_scale != 1.0:
-            reward = ("next", "agents", "reward")
-            out.set(reward, out.get(reward) * self.config.reward_scale)
-        return out
+        return scale_reward(out, self.config.reward_scale)

@@ -22,10 +22,10 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, EnvInfo,
-                                             TrainingHyperparameters)
+                                             TrainingHyperparameters, scale_reward)
 from flock_torchrl.algorithms.ddpg import OBS_KEYS, validate_actor
-from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_mlp_actor
-from flock_torchrl.models.central import make_central_value, make_value
+from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_mlp_actor, make_value
+from flock_torchrl.models.central import make_central_value
 
 LOC, SCALE = ("agents", "action_preactivation"), ("agents", "action_scale")
 ACTION, LOG_PROB = ("agents", "action"), ("agents", "action_log_prob")
@@ -147,9 +147,7 @@ class PPO(Algorithm):
         keep = batch.select(*[agents + (k,) for k in self._keys + ["action", "action_log_prob"]],
                             *[("next",) + agents + (k,) for k in
                               self._keys + ["reward", "done", "terminated"]])
-        reward = ("next", "agents", "reward")
-        keep = keep.detach()
-        keep.set(reward, keep.get(reward) * self.config.reward_scale)
+        keep = scale_reward(keep.detach(), self.config.reward_scale)
         self.gae(keep)
         steps = keep.reshape(-1)
         steps.set(ACTIVE, steps.get(("agents", "status")) == 0)

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from flock_torchrl.models.bcddpg import (ACTION, STATE_ACTION_VALUE, NetworkConfig,
-                                         _frame_modules, _input_keys, _scales, make_value)
+                                         _frame_modules, _input_keys, _scales)
 from flock_torchrl.models.mlp import make_mlp
 
 STATUS = ("agents", "status")
@@ -86,4 +86,4 @@ def make_central_value(sizes: dict[str, int], net: NetworkConfig, n_agents: int,
     return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), v)
 
 
-__all__ = ["CentralQ", "CentralValue", "make_central_critic", "make_central_value", "make_value"]
+__all__ = ["CentralQ", "CentralValue", "make_central_critic", "make_central_value"]

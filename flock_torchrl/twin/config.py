@@ -83,3 +83,30 @@ def load_config(cls: type[T], path: str | Path | None = None,
 
 def to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
+
+
+def config_from_cli(cls: type[T], prog: str, description: str, example: str,
+                    argv: list[str] | None = None) -> T:
+    """`cls` from `--config FILE` and `key=value` overrides on the command line of `prog`."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", default=None, help=f"YAML file, e.g. conf/twin/{example}")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides")
+    args = parser.parse_args(argv)
+    return load_config(cls, args.config, args.overrides)
+
+
+def run_until_stopped(process, ports_key: str) -> dict:
+    """Print `process.ports` as `{ports_key: ...}` (the harness reads it), run it until it ends
+    or SIGINT / SIGTERM sets `stop_requested`, and return its summary."""
+    import json
+    import signal
+
+    def stop(*_):
+        process.stop_requested = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    print(json.dumps({ports_key: process.ports}), flush=True)
+    return process.run()

@@ -32,11 +32,9 @@ twin are rejected (`rejected_setpoint`).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import selectors
-import signal
 import socket
 import time
 from dataclasses import asdict, dataclass, field
@@ -51,7 +49,7 @@ from flock_torchrl import dynamics as dyn
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.rollout import STATE_KEYS, layouts_td
 from flock_torchrl.task import TaskConfig
-from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.config import config_from_cli, run_until_stopped
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.onboard import OnboardPilot, load_onboard_actor
 from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, UAV_COMPONENT,
@@ -495,21 +493,9 @@ class Fleet:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="flock-fleet", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=None, help="YAML file, e.g. conf/twin/fleet.yaml")
-    parser.add_argument("overrides", nargs="*", help="key=value, e.g. n_agents=6 out_dir=runs/f")
-    args = parser.parse_args(argv)
+    cfg = config_from_cli(FleetConfig, "flock-fleet", __doc__.splitlines()[0], "fleet.yaml", argv)
     torch.set_num_threads(1)
-    cfg = load_config(FleetConfig, args.config, args.overrides)
-    fleet = Fleet(cfg)
-
-    def stop(*_):
-        fleet.stop_requested = True
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    print(json.dumps({"fleet_ports": fleet.ports}), flush=True)
-    summary = fleet.run()
+    summary = run_until_stopped(Fleet(cfg), "fleet_ports")
     print(json.dumps({k: summary[k] for k in ("steps", "real_time_factor", "final_status")}),
           flush=True)
 

@@ -20,11 +20,9 @@ against the next estimate is the digital model's one-step error (`model_error`).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import selectors
-import signal
 import socket
 import time
 from collections import deque
@@ -42,7 +40,7 @@ from flock_torchrl.envs.flocking import FlockingEnv
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY, NEIGHBOUR_OBS
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
-from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.config import config_from_cli, run_until_stopped
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, Encoder,
@@ -496,21 +494,9 @@ class TwinServer:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="flock-twin", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=None, help="YAML file, e.g. conf/twin/twin.yaml")
-    parser.add_argument("overrides", nargs="*", help="key=value, e.g. policy=apf_tight")
-    args = parser.parse_args(argv)
+    cfg = config_from_cli(TwinConfig, "flock-twin", __doc__.splitlines()[0], "twin.yaml", argv)
     torch.set_num_threads(1)
-    cfg = load_config(TwinConfig, args.config, args.overrides)
-    server = TwinServer(cfg)
-
-    def stop(*_):
-        server.stop_requested = True
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    print(json.dumps({"twin_ports": server.ports}), flush=True)
-    summary = server.run()
+    summary = run_until_stopped(TwinServer(cfg), "twin_ports")
     print(json.dumps({"ticks": summary["ticks"], "events": summary["events"]}), flush=True)
 
 
