@@ -10,6 +10,7 @@ seed: 0  # seeds torch and the env's layouts; must stay below 1000000 (evaluatio
 device: cpu  # torch device of env, networks and buffer
 threads: 1  # torch CPU threads (1 is fastest on small shared machines)
 resume: null  # a run folder or checkpoint folder to continue exactly where it stopped
+init_from: null  # a run folder or checkpoint: a new run starting from its networks and optimizers (fine-tuning)
 ddpg_checkpoint: null  # a DDPG run folder to add to the final evaluation
 
 hydra:

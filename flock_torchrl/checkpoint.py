@@ -139,6 +139,23 @@ def restore(experiment: "Experiment", path: str | Path) -> Path:
     return checkpoint_path
 
 
+def init_networks(experiment: "Experiment", path: str | Path) -> Path:
+    """Start `experiment` from the algorithm state (networks, target networks, optimizers) of
+    the checkpoint at `path` (or the newest of a run folder); its buffer, envs, counters and
+    schedules stay new. Fine-tuning, e.g. on the digital twin's calibrated model."""
+    checkpoint_path = find_checkpoint(path)
+    saved = {}
+    ck = Checkpoint(run=_StateHolder(dict, saved.update))
+    ck.register_adapter(_StateHolder, StateDictCheckpointAdapter(payload_format="torch"))
+    ck.load(checkpoint_path, components=["run"], strict="ignore", tensor_load_kwargs=LOAD_KWARGS)
+    try:
+        experiment.algorithm.load_state_dict(saved["algorithm"])
+    except (KeyError, RuntimeError, ValueError) as error:
+        raise ValueError(f"init_from={str(path)!r}: its algorithm state does not fit "
+                         f"{experiment.cfg.algo_name} with this config ({error})") from error
+    return checkpoint_path
+
+
 @dataclass
 class TrainedPolicy:
     """A trained actor ready to fly, with what its environment must provide."""

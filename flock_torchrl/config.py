@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -96,6 +97,7 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 1
     resume: str | None = None  # a run folder or checkpoint to continue
+    init_from: str | None = None  # a run folder or checkpoint whose networks a new run starts from
     ddpg_checkpoint: str | None = None  # a DDPG run to compare with in the final evaluation
 
     @property
@@ -170,6 +172,11 @@ class TrainConfig:
         if env.crash_on_after_frames is not None and env.crash_on_after_frames < 0:
             raise TrainConfigError(f"env.crash_on_after_frames={env.crash_on_after_frames!r} "
                                    f"must be >= 0 or null")
+        if self.init_from is not None and self.resume is not None:
+            raise TrainConfigError(f"init_from={self.init_from!r} starts a new run and resume="
+                                   f"{self.resume!r} continues one: give one of them")
+        if self.init_from is not None and not Path(self.init_from).expanduser().exists():
+            raise TrainConfigError(f"init_from={self.init_from!r} does not exist")
         if exp.stop_after_frames is not None and exp.stop_after_frames < 1:
             raise TrainConfigError(f"experiment.stop_after_frames={exp.stop_after_frames!r} "
                                    f"must be >= 1 or null")

@@ -64,6 +64,9 @@ class TaskConfig:
     v_max: float = 0.3
     theta_max: float = math.pi / 6  # max heading change per step (heading mode)
     max_accel: float = 3.0  # F/m per action component at |a| = 1 (force mode), units/s^2
+    # fraction of the change to the commanded velocity a UAV makes in one step: 1 is the task's
+    # instant response; < 1 is a first-order lag (the digital twin's calibrated model)
+    velocity_lag: float = 1.0
     # status and safety distances
     crash_on_collision: bool = True  # False: colliding UAVs keep flying (training option)
     d1: float = 0.02  # UAV-UAV collision distance (centres)
@@ -110,6 +113,7 @@ class TaskConfig:
                      "obstacle_radius_max", "v_max", "theta_max", "max_accel", "d1", "d2", "d3",
                      "formation_spacing", "obstacle_sensing_range"):
             _check(getattr(self, name) > 0, name, getattr(self, name), "must be > 0")
+        _check(0 < self.velocity_lag <= 1, "velocity_lag", self.velocity_lag, "must be in (0, 1]")
         _check(self.v_min >= 0, "v_min", self.v_min, "must be >= 0")
         _check(self.v_min <= self.v_max, "v_min", self.v_min, f"must be <= v_max = {self.v_max}")
         _check(self.obstacle_radius_min <= self.obstacle_radius_max, "obstacle_radius_min",

@@ -8,7 +8,7 @@ import hydra
 from omegaconf import DictConfig
 
 from flock_torchrl import CONF_DIR
-from flock_torchrl.checkpoint import find_checkpoint, read_saved_config, restore
+from flock_torchrl.checkpoint import find_checkpoint, init_networks, read_saved_config, restore
 from flock_torchrl.config import TrainConfig, resumed_config, train_config_from_hydra
 from flock_torchrl.experiment import Experiment
 
@@ -23,6 +23,8 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
     experiment = Experiment(cfg, run_dir)
     if checkpoint is not None:
         restore(experiment, checkpoint)
+    elif cfg.init_from:
+        init_networks(experiment, cfg.init_from)
     stats = experiment.train(stop_after_frames=cfg.experiment.stop_after_frames)
     finished = stats["frames"] >= cfg.experiment.total_frames or (
         cfg.experiment.max_wall_minutes is not None

@@ -61,6 +61,16 @@ def test_force_mode_env_accelerates_from_start_speed(make_scene):
     assert out["agents", "vel"][0, 0, 0].item() == pytest.approx(0.15 + 3.0 * 0.05)
 
 
+def test_velocity_lag_approaches_the_commanded_velocity(make_scene):
+    env, td = make_scene([[[0.0, 0.0]]], FAR_TARGET, velocity_lag=0.25)
+    out = step(env, td, [1.0, 0.0])  # from the start velocity 0.15 towards 0.3
+    assert out["agents", "vel"][0, 0, 0].item() == pytest.approx(0.15 + 0.25 * 0.15)
+    assert out["agents", "pos"][0, 0, 0].item() == pytest.approx(0.1875 * 0.05)
+    for _ in range(30):
+        out = step(env, out, [1.0, 0.0])
+    assert out["agents", "vel"][0, 0, 0].item() == pytest.approx(0.3, abs=1e-4)
+
+
 def test_positions_are_clipped_into_the_area(make_scene):
     env, td = make_scene([[[0.995, 0.5]]], [-0.5, 0.5])
     td["agents", "action"] = torch.tensor([[[1.0, 0.0]]])
@@ -335,6 +345,7 @@ def test_runs_on_cuda():
     ({"obstacle_radius_min": 0.0}, "obstacle_radius_min"),
     ({"target_radius": 0.0}, "target_radius"), ({"action_mode": "thrust"}, "action_mode"),
     ({"n_obstacles": 60}, "n_obstacles"), ({"d1": 0.05}, "d1"), ({"max_steps": 0}, "max_steps"),
+    ({"velocity_lag": 0.0}, "velocity_lag"), ({"velocity_lag": 1.5}, "velocity_lag"),
 ])
 def test_bad_task_values_are_named_before_any_work(override, name):
     with pytest.raises(TaskConfigError, match=name):

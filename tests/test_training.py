@@ -72,6 +72,7 @@ def test_paper_preset_uses_table_one():
     ("experiment.collector_workers=0", "collector_workers"),
     ("experiment.collector_workers=3", "collector_workers x env.num_envs"),
     ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
+    ("init_from=/no/such/run", "init_from"), ("+env.task.velocity_lag=0", "velocity_lag"),
 ])
 def test_bad_training_settings_are_named(override, named):
     with pytest.raises(TrainConfigError, match=named):
@@ -204,6 +205,25 @@ def test_checkpoint_is_a_flock_eval_policy(tmp_path):
     results = evaluate(cfg, tmp_path / "eval")
     assert set(results) == {"bcddpg_seed0", "greedy"}
     assert (tmp_path / "eval" / "trajectories" / "bcddpg_seed0" / "M6").exists()
+
+
+def test_init_from_starts_a_new_run_from_trained_networks(tmp_path):
+    run(train_config("experiment.stop_after_frames=512"), tmp_path / "base")
+    trained = Experiment(train_config(), tmp_path / "probe")
+    restore(trained, tmp_path / "base")
+    fine = train_config(f"init_from={tmp_path / 'base'}", "+env.task.velocity_lag=0.2",
+                        "experiment.total_frames=256")
+    stats = run(fine, tmp_path / "fine")
+    assert stats["frames"] == 256  # counters start at zero
+    tuned = Experiment(train_config(), tmp_path / "probe2")
+    restore(tuned, tmp_path / "fine")
+    before, after = parameters(trained), parameters(tuned)
+    # the critic moved from the trained one, not from a fresh initialisation
+    name = next(k for k in before if "value" in k and k.endswith("weight"))
+    fresh = parameters(Experiment(train_config(), tmp_path / "probe3"))
+    assert (after[name] - before[name]).norm() < (fresh[name] - before[name]).norm()
+    with pytest.raises(TrainConfigError, match="give one of them"):
+        train_config(f"init_from={tmp_path / 'base'}", f"resume={tmp_path / 'base'}")
 
 
 def test_resume_from_the_command_line_continues_the_run(tmp_path):

@@ -234,6 +234,8 @@ class FlockingEnv(EnvBase):
         else:
             vel, heading = dyn.force_mode_velocity(action, self.vel, self.heading, task.max_accel,
                                                    task.v_min, task.v_max, task.dt)
+        if task.velocity_lag < 1:
+            vel = self.vel + task.velocity_lag * (vel - self.vel)
         prev_pos = self.pos
         moving = active.unsqueeze(-1)
         vel = torch.where(moving, vel, torch.zeros_like(vel))
