@@ -193,18 +193,23 @@ def test_the_shipped_configs_load():
 
 
 def test_calibration_recovers_a_known_velocity_lag():
-    from flock_torchrl.twin.calibration import calibrate
+    from flock_torchrl.twin.calibration import CommandLog, Sample, calibrate
 
     rng = np.random.default_rng(0)
     alpha, dt = 0.3, 0.05
-    pos, vel = np.zeros(2), np.zeros(2)
-    ticks = []
-    for k in range(200):
-        command = rng.uniform(-0.3, 0.3, 2)
-        ticks.append({"t": k * dt, "pos": [pos.tolist()], "vel": [vel.tolist()],
-                      "command": [command.tolist()], "commanded": [0], "stale": [False]})
-        vel = vel + alpha * (command - vel)
-        pos = pos + vel * dt
-    result = calibrate(ticks)
-    assert result["alpha"] == pytest.approx(alpha, abs=1e-6)
-    assert result["one_step_error_calibrated"] < 1e-9 < result["one_step_error_task_model"]
+    samples, logs = {}, {}
+    for uav in range(2):
+        pos, vel, log, record = np.zeros(2), np.zeros(2), CommandLog(), []
+        for k in range(100):
+            command = rng.uniform(-0.3, 0.3, 2)
+            record.append(Sample(k * dt, pos.copy(), vel.copy()))
+            log.add(k * dt, command)
+            vel = vel + alpha * (command - vel)
+            pos = pos + vel * dt
+        samples[uav], logs[uav] = record, log
+    result = calibrate(samples, logs, dt)
+    assert result["alpha"] == pytest.approx(alpha, abs=1e-3)
+    for horizon in ("one_step", "4_steps"):
+        assert result[horizon]["calibrated"] < 1e-4 * result[horizon]["task_model"]
+    with pytest.raises(ValueError, match="calibration needs"):
+        calibrate({0: samples[0][:5]}, {0: logs[0]}, dt)

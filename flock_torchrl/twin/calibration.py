@@ -1,92 +1,192 @@
-"""Calibrating the digital model's velocity response to the fleet's telemetry.
+"""The digital model's velocity response, its prediction of a UAV, and its calibration.
 
-The task's model (FlockingEnv) moves a UAV at the commanded velocity at once:
-`p' = p + c dt`. A multirotor's velocity lags its set-point, so the calibrated model is a
-first-order lag: `v' = v + alpha (c - v)`, `p' = p + v' dt`, with one `alpha` in (0, 1] for the
-fleet (alpha = 1 is the task's model; the time constant is -dt / ln(1 - alpha)). `alpha` is
-fitted by least squares on the one-step position error over the twin's record (`ticks.jsonl`:
-per control step the estimated positions `pos`, velocities `vel`, the set-points `command` and
-which UAVs got one), using consecutive steps where the UAV was commanded and fresh in both.
+The task's model (FlockingEnv) moves a UAV at the commanded velocity at once. A multirotor's
+velocity lags its set-point, so the digital model can carry FlockingEnv's first-order lag
+(`TaskConfig.velocity_lag` = alpha): per task step dt, `v' = v + alpha (c - v)`, `p' = p + v' dt`,
+and for a fraction h of a step `alpha_h = 1 - (1 - alpha)^(h / dt)`. alpha = 1 is the task's
+model; the time constant is -dt / ln(1 - alpha).
+
+`predict` carries a UAV from one telemetry sample to a later time under the set-points in
+effect at the UAV meanwhile (each takes effect when it arrives: sent time plus the downlink
+delay). Calibration fits alpha to a flight's telemetry by minimising the error of predicting each
+sample from the one `horizon_steps` task steps before (`fit_velocity_lag`; a first-order lag
+fitted one step ahead is too slow further ahead, as a multirotor's response is closer to a
+delayed second-order one), and reports the task model's and the fitted model's prediction
+errors one step and `horizon_steps` ahead on held-out samples (`calibrate`).
 
 ```
-python -m flock_torchrl.twin.calibration runs/flight/twin/ticks.jsonl
+python -m flock_torchrl.twin.calibration runs/flight/twin/telemetry.jsonl
 ```
-prints alpha fitted on the first half of the steps and the one-step prediction error of both
-models on the second half.
+prints alpha fitted on the first half of the samples and both models' errors on the second half.
 """
 
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import minimize_scalar
+
+MIN_ALPHA = 1e-3
 
 
-def one_step_pairs(ticks: list[dict]) -> dict[str, np.ndarray]:
-    """Per (UAV, step) with a set-point at t and fresh estimates at t and t + 1: position `p`,
-    velocity `v`, set-point `c` at t, position `p_next` at t + 1, and the step `dt` (task s)."""
-    rows = {"p": [], "v": [], "c": [], "p_next": [], "dt": []}
-    for now, nxt in zip(ticks, ticks[1:]):
-        if "command" not in now:
+@dataclass
+class CommandLog:
+    """The set-points sent to one UAV at `times` (ascending, task units/s); each is in effect
+    at the UAV from its time plus `delay` (the downlink's, as last estimated) on."""
+
+    times: list[float] = field(default_factory=list)
+    commands: list[np.ndarray] = field(default_factory=list)
+    delay: float = 0.0
+
+    def add(self, sent_time: float, command: np.ndarray) -> None:
+        self.times.append(sent_time)
+        self.commands.append(np.asarray(command, dtype=np.float64))
+
+    @property
+    def first_effective(self) -> float:
+        return self.times[0] + self.delay if self.times else math.inf
+
+    def pieces(self, t0: float, t1: float) -> list[tuple[float, float, np.ndarray | None]]:
+        """`(start, end, command)` covering [t0, t1]; command None before the first one."""
+        t0, t1 = t0 - self.delay, t1 - self.delay  # on the sending clock
+        k = bisect.bisect_right(self.times, t0) - 1
+        out, start = [], t0
+        while start < t1:
+            nxt = self.times[k + 1] if k + 1 < len(self.times) else math.inf
+            end = min(t1, nxt)
+            if end > start:
+                out.append((start + self.delay, end + self.delay,
+                            self.commands[k] if k >= 0 else None))
+            start, k = end, k + 1
+        return out
+
+
+def predict(pos: np.ndarray, vel: np.ndarray, t0: float, t1: float, log: CommandLog,
+            alpha: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity at `t1` of a UAV at (`pos`, `vel`) at `t0`, by the digital model
+    with lag `alpha` per `dt` under the set-points of `log` (none yet: constant velocity)."""
+    pos, vel = np.array(pos, dtype=np.float64), np.array(vel, dtype=np.float64)
+    for start, end, command in log.pieces(t0, t1):
+        span = end - start
+        steps = max(1, math.ceil(span / dt - 1e-9))
+        h = span / steps
+        if command is None:
+            pos = pos + vel * span
             continue
-        for uav in now["commanded"]:
-            if nxt["stale"][uav] or now["stale"][uav]:
-                continue
-            rows["p"].append(now["pos"][uav])
-            rows["v"].append(now["vel"][uav])
-            rows["c"].append(now["command"][uav])
-            rows["p_next"].append(nxt["pos"][uav])
-            rows["dt"].append(nxt["t"] - now["t"])
-    out = {k: np.asarray(v, dtype=np.float64) for k, v in rows.items()}
-    out["dt"] = out["dt"].reshape(-1, 1)
-    return out
+        a = 1.0 - (1.0 - alpha) ** (h / dt) if alpha < 1 else 1.0
+        for _ in range(steps):
+            vel = vel + a * (command - vel)
+            pos = pos + vel * h
+    return pos, vel
 
 
-def fit_velocity_lag(pairs: dict[str, np.ndarray]) -> float:
-    """The alpha in (0, 1] that minimises the one-step position error of the lag model."""
-    x = (pairs["dt"] * (pairs["c"] - pairs["v"])).ravel()
-    y = (pairs["p_next"] - pairs["p"] - pairs["dt"] * pairs["v"]).ravel()
-    if not len(x) or not np.dot(x, x) > 0:
-        raise ValueError("no commanded step with a velocity change to fit alpha on")
-    return float(np.clip(np.dot(x, y) / np.dot(x, x), 1e-3, 1.0))
+@dataclass
+class Sample:
+    t: float  # twin clock, when the UAV measured it
+    pos: np.ndarray  # task units
+    vel: np.ndarray
 
 
-def prediction_error(pairs: dict[str, np.ndarray], alpha: float) -> float:
-    """Mean one-step position error (task units) of the lag model with `alpha` (1: the task's)."""
-    vel = pairs["v"] + alpha * (pairs["c"] - pairs["v"])
-    predicted = pairs["p"] + pairs["dt"] * vel
-    return float(np.linalg.norm(pairs["p_next"] - predicted, axis=-1).mean())
+def sample_pairs(samples: list[Sample], horizon: float,
+                 tolerance: float) -> list[tuple[Sample, Sample]]:
+    """Pairs of one UAV's samples: each with the later one nearest to `horizon` after it,
+    if within `tolerance` of that."""
+    times = [s.t for s in samples]
+    pairs = []
+    for k, a in enumerate(samples):
+        j = bisect.bisect_left(times, a.t + horizon, lo=k + 1)
+        best = min((i for i in (j - 1, j) if k < i < len(samples)),
+                   key=lambda i: abs(times[i] - a.t - horizon), default=None)
+        if best is not None and abs(times[best] - a.t - horizon) <= tolerance:
+            pairs.append((a, samples[best]))
+    return pairs
 
 
-def calibrate(ticks: list[dict], dt: float = 0.05) -> dict:
-    pairs = one_step_pairs(ticks)
-    n = len(pairs["p"])
-    if n < 20:
-        raise ValueError(f"{n} usable steps; calibration needs at least 20")
-    half = n // 2
-    fit = {k: v[:half] for k, v in pairs.items()}
-    test = {k: v[half:] for k, v in pairs.items()}
-    alpha = fit_velocity_lag(fit)
-    before, after = prediction_error(test, 1.0), prediction_error(test, alpha)
-    return {"alpha": alpha, "time_constant_s": -dt / math.log(1 - alpha) if alpha < 1 else 0.0,
-            "fit_steps": half, "test_steps": n - half,
-            "one_step_error_task_model": before, "one_step_error_calibrated": after,
-            "error_ratio": after / before if before > 0 else None}
+def prediction_error(pairs: list[tuple[Sample, Sample, CommandLog]], alpha: float,
+                     dt: float) -> float:
+    """Mean distance (task units) between each sample and its prediction from the one before."""
+    if not pairs:
+        return math.nan
+    return float(np.mean([np.linalg.norm(predict(a.pos, a.vel, a.t, b.t, log, alpha, dt)[0]
+                                         - b.pos) for a, b, log in pairs]))
 
 
-def read_ticks(path: str | Path) -> list[dict]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+def fit_velocity_lag(pairs: list[tuple[Sample, Sample, CommandLog]], dt: float) -> float:
+    """The alpha in [MIN_ALPHA, 1] with the smallest `prediction_error` on `pairs`."""
+    if not pairs:
+        raise ValueError("no pair of consecutive samples to fit alpha on")
+    result = minimize_scalar(lambda a: prediction_error(pairs, a, dt), bounds=(MIN_ALPHA, 1.0),
+                             method="bounded", options={"xatol": 1e-4})
+    best = float(result.x)
+    return 1.0 if prediction_error(pairs, 1.0, dt) <= result.fun else best
+
+
+def calibrate(samples: dict[int, list[Sample]], logs: dict[int, CommandLog], dt: float,
+              horizon_steps: int = 4, min_pairs: int = 20) -> dict:
+    """Fit alpha to predicting each commanded sample `horizon_steps` task steps ahead, on the
+    first half (in time) of the samples; on the second half, both models' errors at that
+    horizon and at one step (the next sample, about dt later)."""
+    def pairs_at(horizon):
+        pairs = [(a, b, logs[uav]) for uav, s in samples.items()
+                 for a, b in sample_pairs(s, horizon * dt, dt / 2)
+                 if a.t >= logs[uav].first_effective]
+        return sorted(pairs, key=lambda p: p[0].t)
+
+    fit_on = pairs_at(horizon_steps)
+    if len(fit_on) < min_pairs:
+        raise ValueError(f"{len(fit_on)} usable sample pairs; calibration needs {min_pairs}")
+    split = fit_on[len(fit_on) // 2][0].t
+    alpha = fit_velocity_lag([p for p in fit_on if p[0].t < split], dt)
+    result = {"alpha": alpha,
+              "time_constant_s": -dt / math.log(1 - alpha) if alpha < 1 else 0.0,
+              "horizon_steps": horizon_steps, "fit_until_t": split}
+    for name, horizon in (("one_step", 1), (f"{horizon_steps}_steps", horizon_steps)):
+        test = [p for p in pairs_at(horizon) if p[0].t >= split]
+        before, after = prediction_error(test, 1.0, dt), prediction_error(test, alpha, dt)
+        result[name] = {"pairs": len(test), "task_model": before, "calibrated": after,
+                        "ratio": after / before if before > 0 else None}
+    return result
+
+
+def read_record(path: str | Path) -> tuple[dict[int, list[Sample]], dict[int, CommandLog], float]:
+    """A twin's `telemetry.jsonl`: samples (`kind` sample), set-points as sent (`command`) and
+    downlink delay estimates (`delay`, the last one counts), the task's dt in the header."""
+    samples: dict[int, list[Sample]] = {}
+    logs: dict[int, CommandLog] = {}
+    dt = None
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        row = json.loads(line)
+        if row["kind"] == "header":
+            dt = row["dt"]
+            continue
+        uav = row["uav"]
+        logs.setdefault(uav, CommandLog())
+        if row["kind"] == "sample":
+            samples.setdefault(uav, []).append(Sample(row["t"], np.asarray(row["pos"]),
+                                                      np.asarray(row["vel"])))
+        elif row["kind"] == "delay":
+            logs[uav].delay = row["delay"]
+        else:
+            logs[uav].add(row["t"], np.asarray(row["command"]))
+    if dt is None:
+        raise ValueError(f"{path}: no header line with the task's dt")
+    return samples, logs, dt
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="fit the digital model's velocity lag")
-    parser.add_argument("ticks", nargs="+", help="ticks.jsonl of one or more twin runs")
+    parser.add_argument("record", help="telemetry.jsonl of a twin run")
     args = parser.parse_args(argv)
-    ticks = [tick for path in args.ticks for tick in read_ticks(path)]
-    print(json.dumps(calibrate(ticks), indent=1))
+    samples, logs, dt = read_record(args.record)
+    print(json.dumps(calibrate(samples, logs, dt), indent=1))
 
 
 if __name__ == "__main__":

@@ -229,12 +229,15 @@ class Fleet:
                 except OSError as error:  # ICMP unreachable while the twin is down
                     self.events.log("socket_error", uav=uav.index, error=str(error))
                     break
-                messages, errors = decode_datagram(data)
-                for reason in errors:
-                    self.events.log("malformed_packet", uav=uav.index, reason=reason,
-                                    size=len(data))
-                for message in messages:
-                    self._handle(uav, message)
+                self.datagram(uav, data)
+
+    def datagram(self, uav: FleetUAV, data: bytes) -> None:
+        """Take one datagram that arrived for `uav`."""
+        messages, errors = decode_datagram(data)
+        for reason in errors:
+            self.events.log("malformed_packet", uav=uav.index, reason=reason, size=len(data))
+        for message in messages:
+            self._handle(uav, message)
 
     def _handle(self, uav: FleetUAV, message) -> None:
         kind = message.get_type()
@@ -404,47 +407,60 @@ class Fleet:
         return td.select(*STATE_KEYS).unsqueeze(0)
 
     # ------------------------------------------------------------------ main loop
-    def run(self) -> dict[str, Any]:
+    def begin(self) -> None:
+        """Start the clocks and record the start state (before the first `emit`)."""
         cfg = self.cfg
-        physics_dt = 1.0 / cfg.vehicle.physics_rate_hz
-        task_dt = self.scale.to_seconds(self.task.dt)
-        ticks_per_step = max(1, round(task_dt / physics_dt))
-        ticks_per_telemetry = max(1, round(cfg.vehicle.physics_rate_hz / cfg.telemetry_rate_hz))
-        ticks_per_heartbeat = max(1, round(cfg.vehicle.physics_rate_hz / cfg.heartbeat_rate_hz))
+        self.physics_dt = 1.0 / cfg.vehicle.physics_rate_hz
+        self.ticks_per_step = max(1, round(self.scale.to_seconds(self.task.dt) / self.physics_dt))
+        self.ticks_per_telemetry = max(1, round(cfg.vehicle.physics_rate_hz
+                                                / cfg.telemetry_rate_hz))
+        self.ticks_per_heartbeat = max(1, round(cfg.vehicle.physics_rate_hz
+                                                / cfg.heartbeat_rate_hz))
         self.events.log("started", ports=self.ports, twin=[list(u.twin_addr) for u in self.uavs],
                         system_ids=[u.system_id for u in self.uavs],
                         layout_seed=cfg.layout_seed)
         self.boot = self.wall_start = time.monotonic()
         self._record(self.true_state())
-        tick, end_tick = 0, None
+        self.tick, self.end_tick = 0, None
+
+    def emit(self) -> None:
+        """The HEARTBEATs and telemetry due at this physics tick."""
+        if self.tick % self.ticks_per_heartbeat == 0:
+            for uav in self.uavs:
+                self._send(uav, uav.encoder.uav_heartbeat(uav.status, uav.holding))
+        if self.tick % self.ticks_per_telemetry == 0:
+            self._send_telemetry()
+
+    def advance(self) -> bool:
+        """One physics tick: every vehicle steps; at task steps the task's rules (and onboard
+        decisions) apply. False once the episode and `linger_s` after it are over."""
+        for uav in self.uavs:
+            uav.vehicle.step(self._velocity_command(uav))
+        self.tick += 1
+        self.clock = self.tick * self.physics_dt
+        if self.end_tick is None and self.tick % self.ticks_per_step == 0:
+            self._apply_task_rules()
+            if self.pilots:
+                self._onboard_decisions()
+            steps = len(self.records) - 1
+            if steps >= self.task.max_steps or all(u.status != dyn.FLYING for u in self.uavs):
+                self.end_tick = self.tick + round(self.cfg.linger_s / self.physics_dt)
+                self.events.log("episode_end", steps=steps, status=[u.status for u in self.uavs])
+        return self.end_tick is None or self.tick < self.end_tick
+
+    def run(self) -> dict[str, Any]:
+        self.begin()
         while not self.stop_requested:
-            if tick % ticks_per_heartbeat == 0:
-                for uav in self.uavs:
-                    self._send(uav, uav.encoder.uav_heartbeat(uav.status, uav.holding))
-            if tick % ticks_per_telemetry == 0:
-                self._send_telemetry()
+            self.emit()
             lag = time.monotonic() - self.wall_start - self.clock
             self.max_lag_s = max(self.max_lag_s, lag)
-            if lag > cfg.max_lag_s:  # starved: the world pauses rather than rushing to catch up
+            if lag > self.cfg.max_lag_s:  # starved: the world pauses rather than rushing
                 self.wall_start += lag
                 self.paused_s += lag
                 self.events.log("fell_behind", lag_s=round(lag, 3), clock=round(self.clock, 3))
                 lag = 0.0
             self._receive(timeout=max(0.0, -lag))
-            for uav in self.uavs:
-                uav.vehicle.step(self._velocity_command(uav))
-            tick += 1
-            self.clock = tick * physics_dt
-            if end_tick is None and tick % ticks_per_step == 0:
-                self._apply_task_rules()
-                if self.pilots:
-                    self._onboard_decisions()
-                steps = len(self.records) - 1
-                if steps >= self.task.max_steps or all(u.status != dyn.FLYING for u in self.uavs):
-                    end_tick = tick + round(cfg.linger_s / physics_dt)
-                    self.events.log("episode_end", steps=steps,
-                                    status=[u.status for u in self.uavs])
-            if end_tick is not None and tick >= end_tick:
+            if not self.advance():
                 break
         return self.finish()
 

@@ -199,6 +199,54 @@ class DirectionStats:
                 "delay_max_s": float(delays.max())}
 
 
+class LinkQueue:
+    """The impairments of `LinksConfig` on datagrams in flight, on any clock: `submit` a datagram
+    as it enters UAV i's link in one direction, take the survivors from `due(now)`. The relays
+    run it on the wall clock, `lockstep.py` on the simulation's."""
+
+    def __init__(self, cfg: LinksConfig):
+        self.impairments = {(i, d): Impairment(getattr(cfg, d), [cfg.seed, i, k])
+                            for i in range(cfg.n_agents) for k, d in enumerate(DIRECTIONS)}
+        self.stats = {(i, d): DirectionStats() for i in range(cfg.n_agents) for d in DIRECTIONS}
+        self._queue: list[tuple[float, int, int, str, bytes, float]] = []
+        self._order = 0
+
+    def submit(self, uav: int, direction: str, data: bytes, arrival: float,
+               link_time: float) -> None:
+        """`data` entered the link at `arrival`; `link_time` is the link clock's reading then
+        (outage and loss windows count on it)."""
+        stats = self.stats[(uav, direction)]
+        stats.received += 1
+        impairment = self.impairments[(uav, direction)]
+        decision = impairment.decide(link_time)
+        if isinstance(decision, str):
+            stats.dropped[decision] += 1
+            return
+        data, mutation = impairment.mutate(data)
+        if mutation is not None:
+            stats.mutated[mutation] += 1
+        self._order += 1
+        heapq.heappush(self._queue, (arrival + decision, self._order, uav, direction, data,
+                                     arrival))
+
+    def next_due(self) -> float | None:
+        return self._queue[0][0] if self._queue else None
+
+    def due(self, now: float):
+        """Yield `(uav, direction, data, arrival)` of every datagram due by `now`, in order."""
+        while self._queue and self._queue[0][0] <= now:
+            _, _, uav, direction, data, arrival = heapq.heappop(self._queue)
+            yield uav, direction, data, arrival
+
+    def delivered(self, uav: int, direction: str, delay: float) -> None:
+        stats = self.stats[(uav, direction)]
+        stats.delivered += 1
+        stats.delays.append(delay)
+
+    def summary(self) -> dict[str, Any]:
+        return {f"{d}/{i}": self.stats[(i, d)].summary() for (i, d) in self.stats}
+
+
 class LinkRelays:
     """The N relays of `LinksConfig`, served by one background thread (`start`, `stop`)."""
 
@@ -211,13 +259,11 @@ class LinkRelays:
         self.fleet_peers: list[tuple[str, int] | None] = [None] * cfg.n_agents
         ports = cfg.twin_ports or [cfg.twin_base_port + i for i in range(cfg.n_agents)]
         self.twin_addrs = [(cfg.twin_host, port) for port in ports]
-        self.impairments = {(i, d): Impairment(getattr(cfg, d), [cfg.seed, i, k])
-                            for i in range(cfg.n_agents) for k, d in enumerate(DIRECTIONS)}
-        self.stats = {(i, d): DirectionStats() for i in range(cfg.n_agents) for d in DIRECTIONS}
-        self._queue: list[tuple[float, int, int, str, bytes, float]] = []
-        self._order = 0
+        self.links = LinkQueue(cfg)
+        self.stats = self.links.stats
         self._clock_started = False
         self._stop = threading.Event()
+        self._serving = threading.Event()
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = socket.socketpair()
         for i in range(cfg.n_agents):
@@ -244,6 +290,7 @@ class LinkRelays:
         self.start_time = time.monotonic()
         self._thread = threading.Thread(target=self._serve, name="link-relays", daemon=True)
         self._thread.start()
+        self._serving.wait(timeout=5)  # a datagram sent before would wait in the socket
         self.events.log("started", listen_ports=self.listen_ports,
                         twin_ports=[a[1] for a in self.twin_addrs])
         return self
@@ -262,12 +309,14 @@ class LinkRelays:
         return summary
 
     def summary(self) -> dict[str, Any]:
-        return {f"{d}/{i}": self.stats[(i, d)].summary() for (i, d) in self.stats}
+        return self.links.summary()
 
     def _serve(self) -> None:
+        self._serving.set()
         while not self._stop.is_set():
             now = time.monotonic()
-            timeout = max(0.0, self._queue[0][0] - now) if self._queue else 0.1
+            due = self.links.next_due()
+            timeout = max(0.0, due - now) if due is not None else 0.1
             for key, _ in self.selector.select(timeout=min(timeout, 0.1)):
                 if key.data is None:
                     key.fileobj.recv(16)
@@ -294,23 +343,10 @@ class LinkRelays:
                 self.events.log("foreign_datagram", uav=uav, sender=list(addr))
                 continue
             arrival = time.monotonic()
-            stats = self.stats[(uav, direction)]
-            stats.received += 1
-            decision = self.impairments[(uav, direction)].decide(arrival - self.start_time)
-            if isinstance(decision, str):
-                stats.dropped[decision] += 1
-                continue
-            data, mutation = self.impairments[(uav, direction)].mutate(data)
-            if mutation is not None:
-                stats.mutated[mutation] += 1
-            self._order += 1
-            heapq.heappush(self._queue, (arrival + decision, self._order, uav, direction, data,
-                                         arrival))
+            self.links.submit(uav, direction, data, arrival, arrival - self.start_time)
 
     def _deliver_due(self) -> None:
-        now = time.monotonic()
-        while self._queue and self._queue[0][0] <= now:
-            _, _, uav, direction, data, arrival = heapq.heappop(self._queue)
+        for uav, direction, data, arrival in self.links.due(time.monotonic()):
             if direction == "uplink":
                 sock, addr = self.twin_socks[uav], self.twin_addrs[uav]
             else:
@@ -320,9 +356,7 @@ class LinkRelays:
             except OSError as error:
                 self.events.log("socket_error", uav=uav, direction=direction, error=str(error))
                 continue
-            stats = self.stats[(uav, direction)]
-            stats.delivered += 1
-            stats.delays.append(time.monotonic() - arrival)
+            self.links.delivered(uav, direction, time.monotonic() - arrival)
 
 
 def _udp_socket(host: str, port: int) -> socket.socket:

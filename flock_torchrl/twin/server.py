@@ -40,6 +40,7 @@ from flock_torchrl.envs.flocking import FlockingEnv
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY, NEIGHBOUR_OBS
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
+from flock_torchrl.twin.calibration import CommandLog, Sample, calibrate, predict
 from flock_torchrl.twin.config import config_from_cli, run_until_stopped
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
 from flock_torchrl.twin.events import EventLog
@@ -78,6 +79,11 @@ class TwinConfig:
     done_linger_s: float = 0.5  # ... or this long after every UAV reported arrived/collided
     out_dir: str | None = None  # events.jsonl, ticks.jsonl (as it goes), summary.json (each s)
     ready_file: str | None = None  # {"ports": [...]} written once the sockets are bound
+    velocity_lag: float = 1.0  # the digital model's velocity response (1: the task's instant one)
+    calibrate_after_steps: int = 0  # fit velocity_lag to the telemetry after this many control
+    # steps and use it from then on (0: never)
+    predict_with_model: bool = False  # mirror each UAV where the digital model puts it when the
+    # next set-point reaches it (under the set-points in flight); False: the filter's estimate now
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     scale: TwinScale = field(default_factory=TwinScale)
 
@@ -107,6 +113,12 @@ class TwinConfig:
         for name in ("stale_after_s", "desync_innovation", "heartbeat_rate_hz",
                      "timesync_rate_hz", "altitude_gain", "duration_s", "done_linger_s"):
             finite_positive(f"twin.{name}", getattr(self, name))
+        require(isinstance(self.velocity_lag, (int, float)) and 0 < self.velocity_lag <= 1,
+                f"twin.velocity_lag={self.velocity_lag!r} must be in (0, 1]")
+        require(isinstance(self.calibrate_after_steps, int) and self.calibrate_after_steps >= 0,
+                f"twin.calibrate_after_steps={self.calibrate_after_steps!r} must be an int >= 0")
+        require(isinstance(self.predict_with_model, bool),
+                f"twin.predict_with_model={self.predict_with_model!r} must be true or false")
         require(isinstance(self.desync_samples, int) and self.desync_samples >= 1,
                 f"twin.desync_samples={self.desync_samples!r} must be an int >= 1")
 
@@ -126,6 +138,7 @@ class TwinUAV:
         self.offset: float | None = None  # fleet clock - twin clock, seconds
         self.offset_source = "none"
         self.timesync: deque[tuple[float, float]] = deque(maxlen=TIMESYNC_KEEP)  # (rtt, offset)
+        self.timesync_requested = False
         self.newest_stamp_ms: int | None = None
         self.down_m: float | None = None
         self.status = dyn.FLYING
@@ -143,6 +156,9 @@ class TwinUAV:
         self.innovations: list[float] = []
         self.model_errors: list[float] = []
         self.predicted_pos: np.ndarray | None = None  # mirror's prediction for the next step
+        self.samples_log: list[Sample] = []  # telemetry on the twin's clock, task units
+        self.commands_log = CommandLog()  # set-points sent, and the downlink delay estimate
+        self.prediction_errors: dict[str, list[float]] = {"task_model": [], "digital_model": []}
 
 
 class TwinServer:
@@ -159,9 +175,9 @@ class TwinServer:
         self.policy = load_policy(cfg.policy, self.task) if cfg.mode == "central" else None
         self.history: deque[torch.Tensor] = deque(
             maxlen=self.policy.history_length if self.policy else 1)
-        self.mirror = FlockingEnv(num_envs=1, task=self.task)
-        # a mid-flight mirror state may hold arrived or collided UAVs, or none flying
-        self.mirror._allow_done_after_reset = True
+        self.velocity_lag = cfg.velocity_lag
+        self.calibration: dict[str, Any] | None = None
+        self.mirror = self._make_mirror()
         start = self.layout["agents", "pos"][0]
         towards = self.layout["target_pos"][0] - start.mean(0)
         self.start_heading = math.atan2(float(towards[1]), float(towards[0]))
@@ -185,16 +201,25 @@ class TwinServer:
         self.relay_encoders = [Encoder(u.system_id, TWIN_COMPONENT) for u in self.uavs]
         self.start = time.monotonic()
         self.ticks: list[dict[str, Any]] = []
-        self._ticks_file = None
+        self._ticks_file = self._telemetry_file = None
+        self.step_s = self.scale.to_seconds(self.task.dt)
         if out is not None:  # written as the run goes, so a crashed twin leaves its record
             out.mkdir(parents=True, exist_ok=True)
             self._ticks_file = open(out / "ticks.jsonl", "w", buffering=1)
+            self._telemetry_file = open(out / "telemetry.jsonl", "w", buffering=1)
+            self._log_record({"kind": "header", "dt": self.task.dt})
         self.stop_requested = False
         if cfg.ready_file:
             path = Path(cfg.ready_file)
             tmp = path.with_name(path.name + ".tmp")
             tmp.write_text(json.dumps({"ports": self.ports}))
             tmp.replace(path)
+
+    def _make_mirror(self) -> FlockingEnv:
+        mirror = FlockingEnv(num_envs=1, task=self.task.replace(velocity_lag=self.velocity_lag))
+        # a mid-flight mirror state may hold arrived or collided UAVs, or none flying
+        mirror._allow_done_after_reset = True
+        return mirror
 
     @property
     def ports(self) -> list[int]:
@@ -215,18 +240,21 @@ class TwinServer:
                 except OSError as error:
                     self.events.log("socket_error", uav=uav.index, error=str(error))
                     break
-                received = self.now()
-                messages, errors = decode_datagram(data)
-                for reason in errors:
-                    self.events.log("malformed_packet", uav=uav.index, reason=reason,
-                                    size=len(data))
-                for message in messages:
-                    if message.get_srcSystem() != uav.system_id:
-                        self.events.log("foreign_system", uav=uav.index,
-                                        system_id=message.get_srcSystem())
-                        continue
-                    uav.fleet_addr = addr
-                    self._handle(uav, message, received)
+                self.datagram(uav, data, addr, self.now())
+
+    def datagram(self, uav: TwinUAV, data: bytes, addr: tuple[str, int],
+                 received: float) -> None:
+        """Take one datagram that arrived at `uav`'s port from `addr` at `received`."""
+        messages, errors = decode_datagram(data)
+        for reason in errors:
+            self.events.log("malformed_packet", uav=uav.index, reason=reason, size=len(data))
+        for message in messages:
+            if message.get_srcSystem() != uav.system_id:
+                self.events.log("foreign_system", uav=uav.index,
+                                system_id=message.get_srcSystem())
+                continue
+            uav.fleet_addr = addr
+            self._handle(uav, message, received)
 
     def _handle(self, uav: TwinUAV, message, received: float) -> None:
         kind = message.get_type()
@@ -243,6 +271,9 @@ class TwinServer:
                 uav.timesync.append((rtt, message.tc1 * 1e-9 - (message.ts1 * 1e-9 + rtt / 2)))
                 uav.offset = min(uav.timesync)[1]
                 uav.offset_source = "timesync"
+                uav.commands_log.delay = self.scale.to_task_time(min(uav.timesync)[0] / 2)
+                self._log_record({"kind": "delay", "uav": uav.index,
+                                  "delay": uav.commands_log.delay})
 
     def _telemetry(self, uav: TwinUAV, message, received: float) -> None:
         stamp = message.time_boot_ms
@@ -270,6 +301,7 @@ class TwinServer:
         pos = self.scale.ned_to_task(np.array(values[:3]))
         vel = self.scale.ned_vel_to_task(np.array(values[3:]))
         uav.down_m = message.z
+        self._record_sample(uav, Sample(self.scale.to_task_time(sample_time), pos, vel))
         innovation = uav.track.update(sample_time, pos, vel)
         if innovation is None:  # older than the state: the offset moved under it
             self.events.log("out_of_order_sample", uav=uav.index, stamp_ms=stamp,
@@ -289,6 +321,41 @@ class TwinServer:
                 uav.desync = False
                 self.events.log("resynced", uav=uav.index)
 
+    def _record_sample(self, uav: TwinUAV, sample: Sample) -> None:
+        """Keep the sample; while the UAV is commanded and the digital model is not the task's
+        (calibrated or configured), score both models' prediction of it from the previous one."""
+        last = uav.samples_log[-1] if uav.samples_log else None
+        uav.samples_log.append(sample)
+        self._log_record({"kind": "sample", "uav": uav.index, "t": sample.t,
+                          "pos": sample.pos.tolist(), "vel": sample.vel.tolist()})
+        log = uav.commands_log
+        if last is None or last.t < log.first_effective \
+                or not 0 < sample.t - last.t <= 4 * self.task.dt or uav.status != dyn.FLYING:
+            return
+        if self.velocity_lag == 1:  # the digital model is the task's: nothing to compare
+            return
+        for name, alpha in (("task_model", 1.0), ("digital_model", self.velocity_lag)):
+            predicted, _ = predict(last.pos, last.vel, last.t, sample.t, log, alpha, self.task.dt)
+            uav.prediction_errors[name].append(float(np.linalg.norm(predicted - sample.pos)))
+
+    def _log_record(self, row: dict[str, Any]) -> None:
+        if self._telemetry_file is not None:
+            self._telemetry_file.write(json.dumps(row) + "\n")
+
+    def _calibrate(self) -> None:
+        """Fit the digital model's velocity lag to the telemetry so far and use it."""
+        try:
+            result = calibrate({u.index: u.samples_log for u in self.uavs},
+                               {u.index: u.commands_log for u in self.uavs}, self.task.dt)
+        except ValueError as error:
+            self.events.log("calibration_failed", reason=str(error))
+            return
+        self.calibration = result
+        self.velocity_lag = result["alpha"]
+        self.mirror = self._make_mirror()
+        self.events.log("calibrated", **{k: round(v, 6) if isinstance(v, float) else v
+                                         for k, v in result.items()})
+
     # ------------------------------------------------------------------ control step
     def _mirror_state(self, now: float) -> TensorDict:
         start_pos = self.layout["agents", "pos"][0]
@@ -301,6 +368,13 @@ class TwinServer:
             elif uav.stale:  # the fleet holds it: last estimate, at rest
                 pos.append(uav.track.x[:2].copy())
                 vel.append(np.zeros(2))
+            elif self.cfg.predict_with_model and uav.commands_log.times:
+                t0 = self.scale.to_task_time(uav.track.time)
+                t1 = self.scale.to_task_time(now) + uav.commands_log.delay
+                p, v = predict(uav.track.x[:2], uav.track.x[2:], t0, t1, uav.commands_log,
+                               self.velocity_lag, self.task.dt)
+                pos.append(p)
+                vel.append(v)
             else:
                 x, _ = uav.track.predict(now)
                 pos.append(x[:2])
@@ -379,6 +453,10 @@ class TwinServer:
             self._send(uav, self.encoder.velocity_setpoint(int(now * 1e3) + 1, uav.system_id,
                                                            vel_ned))
             uav.heading = float(new_heading[0, uav.index])
+            uav.commands_log.add(self.scale.to_task_time(now), vel[0, uav.index].double().numpy())
+            self._log_record({"kind": "command", "uav": uav.index,
+                              "t": uav.commands_log.times[-1],
+                              "command": vel[0, uav.index].tolist()})
             uav.commands += 1
             uav.max_command_age_s = max(uav.max_command_age_s, now - uav.track.time)
             uav.predicted_pos = predicted_pos[uav.index]
@@ -426,35 +504,47 @@ class TwinServer:
             self.events.log("socket_error", uav=uav.index, error=str(error))
 
     # ------------------------------------------------------------------ main loop
+    def begin(self) -> None:
+        self.events.log("started", ports=self.ports, mode=self.cfg.mode, policy=self.cfg.policy,
+                        layout_seed=self.cfg.layout_seed)
+        self.next_tick, self.next_heartbeat, self.next_timesync = self.step_s, 0.0, 0.0
+        self.done_since = None
+
+    def service(self) -> bool:
+        """HEARTBEAT, TIMESYNC and the control step where due at `now()`. False once every UAV
+        reported arrived or collided `done_linger_s` ago."""
+        cfg, now = self.cfg, self.now()
+        if now >= self.next_heartbeat:
+            self.next_heartbeat += 1.0 / cfg.heartbeat_rate_hz
+            for uav in self.uavs:
+                if uav.fleet_addr is not None:
+                    self._send(uav, self.encoder.twin_heartbeat())
+        periodic = now >= self.next_timesync
+        if periodic:
+            self.next_timesync += 1.0 / cfg.timesync_rate_hz
+        for uav in self.uavs:  # also at once when a UAV is first heard
+            if uav.fleet_addr is not None and (periodic or not uav.timesync_requested):
+                self._send(uav, self.encoder.timesync(0, int(self.now() * 1e9)))
+                uav.timesync_requested = True
+        if now >= self.next_tick:
+            self.next_tick = max(self.next_tick + self.step_s, now)
+            self.control_step()
+            if len(self.ticks) % SUMMARY_EVERY_TICKS == 0:
+                self._write_summary()
+            if len(self.ticks) == cfg.calibrate_after_steps:
+                self._calibrate()
+        if all(u.ever_heard and u.status != dyn.FLYING for u in self.uavs):
+            self.done_since = now if self.done_since is None else self.done_since
+            if now - self.done_since >= cfg.done_linger_s:
+                return False
+        return True
+
     def run(self) -> dict[str, Any]:
-        cfg = self.cfg
-        step_s = self.scale.to_seconds(self.task.dt)
-        self.events.log("started", ports=self.ports, mode=cfg.mode, policy=cfg.policy,
-                        layout_seed=cfg.layout_seed)
-        next_tick, next_heartbeat, next_timesync = step_s, 0.0, 0.0
-        done_since = None
-        while not self.stop_requested and self.now() < cfg.duration_s:
-            self._receive(timeout=max(0.0, next_tick - self.now()))
-            now = self.now()
-            if now >= next_heartbeat:
-                next_heartbeat += 1.0 / cfg.heartbeat_rate_hz
-                for uav in self.uavs:
-                    if uav.fleet_addr is not None:
-                        self._send(uav, self.encoder.twin_heartbeat())
-            if now >= next_timesync:
-                next_timesync += 1.0 / cfg.timesync_rate_hz
-                for uav in self.uavs:
-                    if uav.fleet_addr is not None:
-                        self._send(uav, self.encoder.timesync(0, int(self.now() * 1e9)))
-            if now >= next_tick:
-                next_tick = max(next_tick + step_s, now)
-                self.control_step()
-                if len(self.ticks) % SUMMARY_EVERY_TICKS == 0:
-                    self._write_summary()
-            if all(u.ever_heard and u.status != dyn.FLYING for u in self.uavs):
-                done_since = now if done_since is None else done_since
-                if now - done_since >= cfg.done_linger_s:
-                    break
+        self.begin()
+        while not self.stop_requested and self.now() < self.cfg.duration_s:
+            self._receive(timeout=max(0.0, self.next_tick - self.now()))
+            if not self.service():
+                break
         return self.finish()
 
     def summary(self) -> dict[str, Any]:
@@ -463,12 +553,19 @@ class TwinServer:
             return {"mean": float(np.mean(values)) if values else None,
                     "max": float(np.max(values)) if values else None, "count": len(values)}
 
+        pooled = {k: stats([e for u in self.uavs for e in u.prediction_errors[k]])
+                  for k in ("task_model", "digital_model")}
         return {"mode": self.cfg.mode, "policy": self.cfg.policy, "run_s": self.now(),
+                "velocity_lag": self.velocity_lag, "calibration": self.calibration,
+                "prediction_error": pooled,
                 "ticks": len(self.ticks), "events": dict(self.events.counts),
                 "uavs": [{"samples": u.samples, "commands": u.commands, "relays": u.relays,
                           "max_command_age_s": u.max_command_age_s,
                           "innovation": stats(u.innovations),
-                          "model_error": stats(u.model_errors), "status": u.status,
+                          "model_error": stats(u.model_errors),
+                          "prediction_error": {k: stats(v)
+                                               for k, v in u.prediction_errors.items()},
+                          "downlink_delay": u.commands_log.delay, "status": u.status,
                           "clock_offset_source": u.offset_source} for u in self.uavs]}
 
     def _write_summary(self) -> dict[str, Any]:
@@ -482,8 +579,9 @@ class TwinServer:
 
     def finish(self) -> dict[str, Any]:
         summary = self._write_summary()
-        if self._ticks_file is not None:
-            self._ticks_file.close()
+        for file in (self._ticks_file, self._telemetry_file):
+            if file is not None:
+                file.close()
         self.events.log("finished", ticks=len(self.ticks), events=dict(self.events.counts))
         for uav in self.uavs:
             self.selector.unregister(uav.sock)

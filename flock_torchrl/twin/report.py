@@ -1,0 +1,271 @@
+"""The sim-to-real report: policies on the same layouts in the digital model (FlockingEnv) and
+on the fleet (rotorpy vehicles behind impaired MAVLink links, `lockstep.fly`), across link
+latency x loss, with F1-F9 side by side, the twin's prediction errors, and plots.
+
+```
+python -m flock_torchrl.twin.report --config conf/twin/report.yaml --out results/twin/sim_to_real
+```
+
+Each variant is a policy, the twin's settings for it (e.g. the calibrated digital model and
+model-based prediction), and the digital model it is compared with (`velocity_lag`: 1 is the
+task's model, `calibrated` the fitted lag). First the calibration flights (`calibration_policy`
+on `calibration_layouts`, perfect links) fit the digital model's velocity lag to the fleet's
+telemetry (calibration.py), unless `velocity_lag` is given. Every link setting applies to both
+directions of every UAV's link; each flight's links are seeded by its layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.evaluate import load_policy
+from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.rollout import fly_episodes, layouts_td
+from flock_torchrl.twin.calibration import calibrate
+from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.links import LinkConfig
+from flock_torchrl.twin.lockstep import LockstepFlight, fly
+from flock_torchrl.twin.scale import require
+
+CALIBRATED = "calibrated"
+SHOWN = ("F1_arrival_rate", "F3_collision_rate", "F6_arrival_time", "F7_neighbour_distance")
+
+
+@dataclass
+class Variant:
+    name: str = "apf_spread"
+    policy: str = "apf_spread"  # a controller name or a trained run / policy.pt
+    twin: dict[str, Any] = field(default_factory=dict)  # TwinConfig keys for its flights;
+    # velocity_lag: calibrated puts the fitted lag there
+    model_velocity_lag: Any = 1.0  # the digital model it is compared with: a lag or calibrated
+
+
+@dataclass
+class ReportConfig:
+    variants: list[Variant] = field(default_factory=lambda: [Variant()])
+    latencies_s: list[float] = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])
+    losses: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.05])
+    layouts: int = 8  # flights per variant and link setting
+    layout_seed: int = 700000  # layouts layout_seed .. layout_seed + layouts - 1
+    n_agents: int = 6
+    n_obstacles: int = 6
+    velocity_lag: float | None = None  # the calibrated lag; null: fit it by calibration flights
+    calibration_policy: str = "apf_spread"
+    calibration_layouts: int = 4  # seeds layout_seed - 1, - 2, ... (not among the compared)
+    calibration_horizon_steps: int = 4
+    fleet: dict[str, Any] = field(default_factory=dict)  # FleetConfig keys of every flight
+
+    def __post_init__(self) -> None:
+        self.variants = [v if isinstance(v, Variant) else Variant(**v) for v in self.variants]
+        require(self.variants, "report.variants must name at least one variant")
+        for v in self.variants:
+            require(v.model_velocity_lag == CALIBRATED or (
+                isinstance(v.model_velocity_lag, (int, float)) and 0 < v.model_velocity_lag <= 1),
+                f"report.variants[{v.name}].model_velocity_lag={v.model_velocity_lag!r} must be "
+                f"in (0, 1] or {CALIBRATED!r}")
+        for name in ("latencies_s", "losses"):
+            values = getattr(self, name)
+            require(values and all(isinstance(x, (int, float)) and x >= 0 for x in values),
+                    f"report.{name}={values!r} must be a non-empty list of numbers >= 0")
+        require(all(x <= 1 for x in self.losses), f"report.losses={self.losses!r} must be <= 1")
+        require(isinstance(self.layouts, int) and self.layouts >= 1,
+                f"report.layouts={self.layouts!r} must be an int >= 1")
+        require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
+                f"report.velocity_lag={self.velocity_lag!r} must be in (0, 1] or null")
+
+
+def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
+    """Fly `calibration_policy` on perfect links and fit the velocity lag to the telemetry."""
+    samples, logs = {}, {}
+    seeds = [cfg.layout_seed - 1 - k for k in range(cfg.calibration_layouts)]
+    for seed in seeds:
+        twin = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
+                                  layout_seed=seed, policy=cfg.calibration_policy,
+                                  fleet=cfg.fleet))["twin_server"]
+        for uav in twin.uavs:
+            samples[(seed, uav.index)] = uav.samples_log
+            logs[(seed, uav.index)] = uav.commands_log
+    result = calibrate(samples, logs, twin.task.dt, cfg.calibration_horizon_steps)
+    return {"policy": cfg.calibration_policy, "layout_seeds": seeds, **result}
+
+
+def _resolve(value: Any, lag: float) -> Any:
+    return lag if value == CALIBRATED else value
+
+
+def digital_model(variant: Variant, cfg: ReportConfig, lag: float) -> dict[str, Any]:
+    """F1-F9 of the variant's policy in FlockingEnv with its digital model on the layouts."""
+    model_lag = _resolve(variant.model_velocity_lag, lag)
+    flight = LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles)
+    task = flight.configs()[1].task().replace(velocity_lag=model_lag)
+    layouts = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(cfg.layouts)])
+    loaded = load_policy(variant.policy, task)
+    env = with_neighbour_history(FlockingEnv(num_envs=cfg.layouts, task=task),
+                                 loaded.history_length)
+    traj = fly_episodes(env, loaded.module, layouts)
+    return {"velocity_lag": model_lag, "metrics": evaluate_metrics(traj, task),
+            "per_layout_F1": (traj["agents", "status"][:, -1] == 1).float().mean(-1).tolist()}
+
+
+def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: float,
+                  loss: float) -> dict[str, Any]:
+    twin = {k: _resolve(v, lag) for k, v in variant.twin.items()}
+    link = LinkConfig(latency_s=latency, loss=loss)
+    trajectories, per_layout, errors, events = [], [], {"task_model": [], "digital_model": []}, {}
+    task = None
+    for k in range(cfg.layouts):
+        seed = cfg.layout_seed + k
+        result = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
+                                    layout_seed=seed, policy=variant.policy, uplink=link,
+                                    downlink=link, link_seed=seed, fleet=cfg.fleet, twin=twin))
+        task = result["twin_server"].task
+        trajectories.append(result["trajectory"])
+        per_layout.append(result["fleet"]["metrics"]["F1_arrival_rate"]["mean"])
+        for uav in result["twin_server"].uavs:
+            for name in errors:
+                errors[name].extend(uav.prediction_errors[name])
+        for name, count in result["twin"]["events"].items():
+            events[name] = events.get(name, 0) + count
+    mean = {k: (sum(v) / len(v) if v else None) for k, v in errors.items()}
+    return {"latency_s": latency, "loss": loss,
+            "metrics": evaluate_metrics(torch.cat(trajectories), task),
+            "per_layout_F1": per_layout, "twin_events": events,
+            "prediction_error": {**mean, "samples": len(errors["task_model"]),
+                                 "ratio": mean["digital_model"] / mean["task_model"]
+                                 if mean["task_model"] else None}}
+
+
+def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.monotonic()
+    calibration = None
+    if cfg.velocity_lag is None:
+        calibration = calibration_flights(cfg)
+        lag = calibration["alpha"]
+        print(f"calibration: velocity_lag {lag:.4f}, one-step error ratio "
+              f"{calibration['one_step']['ratio']:.3f}", flush=True)
+    else:
+        lag = cfg.velocity_lag
+    report = {"config": asdict(cfg), "velocity_lag": lag, "calibration": calibration,
+              "threads": torch.get_num_threads(), "variants": {}}
+    for variant in cfg.variants:
+        entry = {"policy": variant.policy, "digital_model": digital_model(variant, cfg, lag),
+                 "fleet": []}
+        report["variants"][variant.name] = entry
+        print(f"{variant.name}: digital model F1 "
+              f"{entry['digital_model']['metrics']['F1_arrival_rate']['mean']:.3f}", flush=True)
+        for latency in cfg.latencies_s:
+            for loss in cfg.losses:
+                flights = fleet_flights(variant, cfg, lag, latency, loss)
+                entry["fleet"].append(flights)
+                print(f"  fleet at {latency * 1e3:.0f} ms, {loss:.0%} loss: F1 "
+                      f"{flights['metrics']['F1_arrival_rate']['mean']:.3f}", flush=True)
+                report["seconds"] = time.monotonic() - start
+                _write(out, report)  # as it goes: a stopped sweep keeps what it measured
+    report["seconds"] = time.monotonic() - start
+    _write(out, report)
+    plot(report, out / "sim_to_real_F1.png")
+    (out / "report.md").write_text(markdown(report))
+    return report
+
+
+def _write(out: Path, report: dict[str, Any]) -> None:
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1, default=lambda x: None if isinstance(x, float)
+                              and not math.isfinite(x) else str(x)))
+    tmp.replace(out / "report.json")
+
+
+def _mean(metrics: dict[str, Any], name: str) -> float | None:
+    return metrics[name]["mean"]
+
+
+def markdown(report: dict[str, Any]) -> str:
+    cfg = report["config"]
+    lines = [f"# Sim-to-real: {cfg['layouts']} layouts (seeds {cfg['layout_seed']}..), "
+             f"N = {cfg['n_agents']}, M = {cfg['n_obstacles']}", "",
+             f"Digital model velocity lag: {report['velocity_lag']:.4f}"]
+    if report["calibration"]:
+        c = report["calibration"]
+        lines += ["", f"Calibration ({c['policy']} on layouts {c['layout_seeds']}, perfect "
+                      f"links): alpha {c['alpha']:.4f} (time constant {c['time_constant_s']:.2f}"
+                      f" s); held-out prediction error one step ahead "
+                      f"{c['one_step']['task_model']:.5f} -> {c['one_step']['calibrated']:.5f} "
+                      f"(ratio {c['one_step']['ratio']:.3f}), {c['horizon_steps']} steps ahead "
+                      f"{c[str(c['horizon_steps']) + '_steps']['task_model']:.5f} -> "
+                      f"{c[str(c['horizon_steps']) + '_steps']['calibrated']:.5f}"]
+    for name, entry in report["variants"].items():
+        dm = entry["digital_model"]["metrics"]
+        lines += ["", f"## {name} (`{entry['policy']}`)", "",
+                  f"Digital model (velocity lag {entry['digital_model']['velocity_lag']:.4g}): "
+                  + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(dm, m))}" for m in SHOWN), "",
+                  "| latency | loss | F1 | F3 | F6 | F7 | F1 gap | prediction error task / "
+                  "digital model |", "|---|---|---|---|---|---|---|---|"]
+        for f in entry["fleet"]:
+            m, p = f["metrics"], f["prediction_error"]
+            gap = _mean(m, "F1_arrival_rate") - _mean(dm, "F1_arrival_rate")
+            pred = (f"{p['task_model']:.5f} / {p['digital_model']:.5f}" if p["task_model"]
+                    else "-")
+            lines.append(f"| {f['latency_s'] * 1e3:.0f} ms | {f['loss']:.0%} | "
+                         + " | ".join(_fmt(_mean(m, k)) for k in SHOWN)
+                         + f" | {gap:+.3f} | {pred} |")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    losses = report["config"]["losses"]
+    fig, axes = plt.subplots(1, len(losses), figsize=(4.2 * len(losses), 3.6), sharey=True,
+                             squeeze=False)
+    for ax, loss in zip(axes[0], losses):
+        for k, (name, entry) in enumerate(report["variants"].items()):
+            rows = [f for f in entry["fleet"] if f["loss"] == loss]
+            color = f"C{k}"
+            ax.plot([f["latency_s"] * 1e3 for f in rows],
+                    [f["metrics"]["F1_arrival_rate"]["mean"] for f in rows], "o-", color=color,
+                    label=f"{name}: fleet")
+            ax.axhline(entry["digital_model"]["metrics"]["F1_arrival_rate"]["mean"],
+                       color=color, ls=":", label=f"{name}: digital model")
+        ax.set_title(f"loss {loss:.0%}")
+        ax.set_xlabel("one-way latency (ms)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("F1 arrival rate")
+    axes[0][-1].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=None, help="YAML, e.g. conf/twin/report.yaml")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("overrides", nargs="*", help="key=value overrides")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = load_config(ReportConfig, args.config, args.overrides)
+    report = run(cfg, Path(args.out))
+    print(f"wrote {args.out}/report.json, report.md, sim_to_real_F1.png in "
+          f"{report['seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

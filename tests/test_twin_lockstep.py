@@ -1,0 +1,124 @@
+"""The fleet and twin on one simulated clock (lockstep.py), online calibration of the digital
+model, model-based prediction across latency, and the sim-to-real report (report.py)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.twin.links import LinkConfig
+from flock_torchrl.twin.lockstep import LockstepFlight, fly
+from flock_torchrl.twin.report import ReportConfig, Variant, run
+from flock_torchrl.twin.scale import TwinConfigError
+
+SHORT = dict(n_agents=3, max_steps=40, layout_seed=2)
+
+
+def test_a_lockstep_flight_is_reproducible_and_scored_on_the_fleets_own_state():
+    first = fly(LockstepFlight(**SHORT))
+    second = fly(LockstepFlight(**SHORT))
+    assert torch.equal(first["trajectory"]["agents", "pos"], second["trajectory"]["agents", "pos"])
+    traj = first["trajectory"]
+    assert traj.shape == (1, 41)
+    # the fleet's metrics are those of its own recorded true states
+    task = first["twin_server"].task
+    assert first["fleet"]["metrics"] == evaluate_metrics(traj, task)
+    # every control step commanded every flying UAV from fresh state
+    ticks = first["twin_server"].ticks
+    assert len(ticks) >= 39
+    assert all(not any(t["stale"][i] for i in t["commanded"]) for t in ticks)
+    assert sum(len(t["commanded"]) for t in ticks) > 3 * 30
+    moved = (traj["agents", "pos"][0, -1] - traj["agents", "pos"][0, 0]).norm(dim=-1)
+    assert (moved > 0.3).all()  # 40 steps of apf_spread towards the target
+
+
+def test_latency_and_loss_reach_the_twin_as_configured():
+    link = LinkConfig(latency_s=0.1, loss=0.2)
+    result = fly(LockstepFlight(**{**SHORT, "max_steps": 120}, uplink=link, downlink=link,
+                                link_seed=3))
+    twin = result["twin_server"]
+    for uav in twin.uavs:  # TIMESYNC (1 Hz) over a symmetric 100 ms link: half the round trip
+        assert uav.commands_log.delay == pytest.approx(0.1, abs=0.011)
+    links = result["links"]
+    sent = sum(v["received"] for v in links.values())
+    lost = sum(v["dropped"]["loss"] for v in links.values())
+    assert 0.15 < lost / sent < 0.25
+    assert all(v["delay_min_s"] >= 0.1 - 1e-9 for v in links.values() if v["delivered"])
+    # samples reach the twin at least 100 ms old: the newest age behind a command shows it
+    assert all(u["max_command_age_s"] >= 0.1 for u in result["twin"]["uavs"])
+
+
+def test_online_calibration_at_least_halves_the_prediction_error():
+    result = fly(LockstepFlight(n_agents=6, max_steps=100, layout_seed=2,
+                                twin={"calibrate_after_steps": 40}))
+    twin = result["twin"]
+    assert twin["events"].get("calibrated") == 1
+    assert 0.01 < twin["velocity_lag"] < 0.5
+    assert twin["calibration"]["one_step"]["ratio"] < 0.5  # held out within the first 40 steps
+    # every sample after the fit, predicted from the previous one by both models
+    pooled = twin["prediction_error"]
+    assert pooled["digital_model"]["count"] > 6 * 40
+    assert pooled["digital_model"]["mean"] < 0.5 * pooled["task_model"]["mean"]
+
+
+def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_arrives():
+    """Across 100 ms each way, the filter's estimate now lags the UAV that the next set-point
+    will reach; the digital model with the set-points in flight predicts it."""
+    link = LinkConfig(latency_s=0.1)
+    errors = {}
+    for name, twin in (("filter", {"velocity_lag": 0.09}),
+                       ("model", {"velocity_lag": 0.09, "predict_with_model": True})):
+        result = fly(LockstepFlight(**SHORT, uplink=link, downlink=link, twin=twin))
+        true = result["trajectory"]["agents", "pos"][0]  # [T + 1, N, 2], one row per task step
+        gaps = []
+        for k, tick in enumerate(result["twin_server"].ticks[5:35], start=6):
+            arrival = min(k + 2, true.shape[0] - 1)  # the set-point of tick k lands 2 steps on
+            for i in tick["commanded"]:
+                gaps.append(float(np.linalg.norm(np.array(tick["pos"][i]) - true[arrival, i].numpy())))
+        errors[name] = float(np.mean(gaps))
+    assert errors["model"] < 0.5 * errors["filter"], errors
+
+
+def test_the_report_compares_digital_model_and_fleet(tmp_path):
+    cfg = ReportConfig(variants=[Variant(name="apf", policy="apf_spread"),
+                                 Variant(name="apf_twin", policy="apf_spread",
+                                         twin={"velocity_lag": "calibrated",
+                                               "predict_with_model": True},
+                                         model_velocity_lag="calibrated")],
+                       latencies_s=[0.0, 0.1], losses=[0.0], layouts=2, n_agents=3,
+                       calibration_layouts=1, fleet={"max_steps": 60})
+    report = run(cfg, tmp_path)
+    saved = json.loads((tmp_path / "report.json").read_text())
+    assert saved["velocity_lag"] == report["velocity_lag"] == report["calibration"]["alpha"]
+    assert report["calibration"]["one_step"]["ratio"] < 0.5
+    plain, twin = report["variants"]["apf"], report["variants"]["apf_twin"]
+    assert plain["digital_model"]["velocity_lag"] == 1.0
+    assert twin["digital_model"]["velocity_lag"] == report["velocity_lag"]
+    for entry in (plain, twin):
+        assert [(f["latency_s"], f["loss"]) for f in entry["fleet"]] == [(0.0, 0.0), (0.1, 0.0)]
+        for flights in entry["fleet"]:
+            assert flights["metrics"]["F1_arrival_rate"]["mean"] == pytest.approx(
+                np.mean(flights["per_layout_F1"]), abs=1e-6)
+    assert plain["fleet"][0]["prediction_error"]["samples"] == 0  # the task's model: no score
+    assert twin["fleet"][1]["prediction_error"]["ratio"] < 0.5
+    assert (tmp_path / "sim_to_real_F1.png").stat().st_size > 10_000
+    assert "| 100 ms | 0% |" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.parametrize("values, named", [
+    ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
+    ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
+    ({"variants": [{"name": "x", "model_velocity_lag": "fitted"}]}, "model_velocity_lag"),
+])
+def test_bad_report_settings_are_named(values, named):
+    with pytest.raises(TwinConfigError, match=named):
+        ReportConfig(**values)
+
+
+def test_bad_twin_calibration_settings_are_named():
+    with pytest.raises(TwinConfigError, match="twin.velocity_lag"):
+        fly(LockstepFlight(**SHORT, twin={"velocity_lag": 1.5}))
+    with pytest.raises(TwinConfigError, match="calibrate_after_steps"):
+        fly(LockstepFlight(**SHORT, twin={"calibrate_after_steps": -1}))
