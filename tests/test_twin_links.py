@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import threading
 import time
 
 import numpy as np
@@ -93,8 +94,11 @@ def _relay_twin_port(bench: Bench) -> int:
 
 def test_latency_and_jitter_bound_every_delay(bench_factory):
     bench = bench_factory(uplink=LinkConfig(latency_s=0.05, jitter_s=0.02))
-    bench.send_up(60, 0.002)
+    # received while sending: a datagram read only after the sending loop would count its wait
+    sender = threading.Thread(target=bench.send_up, args=(60, 0.002))
+    sender.start()
     delays = np.array([d for _, d in bench.receive(bench.twin)])
+    sender.join()
     assert len(delays) == 60
     assert delays.min() >= 0.05
     assert 0.05 < delays.mean() < 0.05 + 0.02 + 0.01  # uniform jitter: mean latency + 0.01
