@@ -85,8 +85,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     cfg = ReportConfig(variants=[Variant(name="apf", policy="apf_spread"),
                                  Variant(name="apf_twin", policy="apf_spread",
                                          twin={"velocity_lag": "calibrated",
-                                               "predict_with_model": True},
-                                         model_velocity_lag="calibrated")],
+                                               "predict_with_model": True})],
                        latencies_s=[0.0, 0.1], losses=[0.0], layouts=2, n_agents=3,
                        calibration_layouts=1, fleet={"max_steps": 60})
     report = run(cfg, tmp_path)
@@ -94,8 +93,9 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     assert saved["velocity_lag"] == report["velocity_lag"] == report["calibration"]["alpha"]
     assert report["calibration"]["one_step"]["ratio"] < 0.5
     plain, twin = report["variants"]["apf"], report["variants"]["apf_twin"]
-    assert plain["digital_model"]["velocity_lag"] == 1.0
-    assert twin["digital_model"]["velocity_lag"] == report["velocity_lag"]
+    for entry in (plain, twin):
+        assert entry["digital_model"]["task_model"]["velocity_lag"] == 1.0
+        assert entry["digital_model"]["calibrated"]["velocity_lag"] == report["velocity_lag"]
     for entry in (plain, twin):
         assert [(f["latency_s"], f["loss"]) for f in entry["fleet"]] == [(0.0, 0.0), (0.1, 0.0)]
         for flights in entry["fleet"]:
@@ -110,7 +110,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
 @pytest.mark.parametrize("values, named", [
     ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
-    ({"variants": [{"name": "x", "model_velocity_lag": "fitted"}]}, "model_velocity_lag"),
+    ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),
 ])
 def test_bad_report_settings_are_named(values, named):
     with pytest.raises(TwinConfigError, match=named):

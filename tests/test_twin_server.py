@@ -207,7 +207,7 @@ def test_calibration_recovers_a_known_velocity_lag():
             vel = vel + alpha * (command - vel)
             pos = pos + vel * dt
         samples[uav], logs[uav] = record, log
-    result = calibrate(samples, logs, dt)
+    result = calibrate(samples, logs, dt, horizon_steps=4)
     assert result["alpha"] == pytest.approx(alpha, abs=1e-3)
     for horizon in ("one_step", "4_steps"):
         assert result[horizon]["calibrated"] < 1e-4 * result[horizon]["task_model"]

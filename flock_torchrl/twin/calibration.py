@@ -128,7 +128,7 @@ def fit_velocity_lag(pairs: list[tuple[Sample, Sample, CommandLog]], dt: float) 
 
 
 def calibrate(samples: dict[int, list[Sample]], logs: dict[int, CommandLog], dt: float,
-              horizon_steps: int = 4, min_pairs: int = 20) -> dict:
+              horizon_steps: int = 1, min_pairs: int = 20) -> dict:
     """Fit alpha to predicting each commanded sample `horizon_steps` task steps ahead, on the
     first half (in time) of the samples; on the second half, both models' errors at that
     horizon and at one step (the next sample, about dt later)."""
@@ -146,7 +146,9 @@ def calibrate(samples: dict[int, list[Sample]], logs: dict[int, CommandLog], dt:
     result = {"alpha": alpha,
               "time_constant_s": -dt / math.log(1 - alpha) if alpha < 1 else 0.0,
               "horizon_steps": horizon_steps, "fit_until_t": split}
-    for name, horizon in (("one_step", 1), (f"{horizon_steps}_steps", horizon_steps)):
+    for name, horizon in {"one_step": 1, f"{horizon_steps}_steps": horizon_steps}.items():
+        if horizon == 1 and name != "one_step":
+            continue
         test = [p for p in pairs_at(horizon) if p[0].t >= split]
         before, after = prediction_error(test, 1.0, dt), prediction_error(test, alpha, dt)
         result[name] = {"pairs": len(test), "task_model": before, "calibrated": after,

@@ -69,12 +69,14 @@ class LockstepFlight:
     uplink: LinkConfig = field(default_factory=LinkConfig)
     downlink: LinkConfig = field(default_factory=LinkConfig)
     link_seed: int = 0
+    scale: dict[str, Any] = field(default_factory=dict)  # TwinScale keys, for fleet and twin
     fleet: dict[str, Any] = field(default_factory=dict)  # other FleetConfig keys
     twin: dict[str, Any] = field(default_factory=dict)  # other TwinConfig keys
 
     def configs(self) -> tuple[FleetConfig, TwinConfig, LinksConfig]:
         shared = {"n_agents": self.n_agents, "n_obstacles": self.n_obstacles,
-                  "max_steps": self.max_steps, "layout_seed": self.layout_seed}
+                  "max_steps": self.max_steps, "layout_seed": self.layout_seed,
+                  "scale": self.scale}
         fleet = build(FleetConfig, merge({"base_port": 0, **self.fleet}, shared), "fleet.")
         twin = build(TwinConfig, merge({"base_port": 0, "policy": self.policy, **self.twin},
                                        shared), "twin.")

@@ -6,9 +6,9 @@ latency x loss, with F1-F9 side by side, the twin's prediction errors, and plots
 python -m flock_torchrl.twin.report --config conf/twin/report.yaml --out results/twin/sim_to_real
 ```
 
-Each variant is a policy, the twin's settings for it (e.g. the calibrated digital model and
-model-based prediction), and the digital model it is compared with (`velocity_lag`: 1 is the
-task's model, `calibrated` the fitted lag). First the calibration flights (`calibration_policy`
+Each variant is a policy and the twin's settings for its flights (e.g. the calibrated digital
+model and model-based prediction); it is flown in two digital models, the task's (instant
+velocity) and the calibrated one (the fitted velocity lag), and on the fleet. First the calibration flights (`calibration_policy`
 on `calibration_layouts`, perfect links) fit the digital model's velocity lag to the fleet's
 telemetry (calibration.py), unless `velocity_lag` is given. Every link setting applies to both
 directions of every UAV's link; each flight's links are seeded by its layout.
@@ -46,7 +46,6 @@ class Variant:
     policy: str = "apf_spread"  # a controller name or a trained run / policy.pt
     twin: dict[str, Any] = field(default_factory=dict)  # TwinConfig keys for its flights;
     # velocity_lag: calibrated puts the fitted lag there
-    model_velocity_lag: Any = 1.0  # the digital model it is compared with: a lag or calibrated
 
 
 @dataclass
@@ -61,17 +60,14 @@ class ReportConfig:
     velocity_lag: float | None = None  # the calibrated lag; null: fit it by calibration flights
     calibration_policy: str = "apf_spread"
     calibration_layouts: int = 4  # seeds layout_seed - 1, - 2, ... (not among the compared)
-    calibration_horizon_steps: int = 4
+    calibration_horizon_steps: int = 1
     fleet: dict[str, Any] = field(default_factory=dict)  # FleetConfig keys of every flight
 
     def __post_init__(self) -> None:
         self.variants = [v if isinstance(v, Variant) else Variant(**v) for v in self.variants]
         require(self.variants, "report.variants must name at least one variant")
-        for v in self.variants:
-            require(v.model_velocity_lag == CALIBRATED or (
-                isinstance(v.model_velocity_lag, (int, float)) and 0 < v.model_velocity_lag <= 1),
-                f"report.variants[{v.name}].model_velocity_lag={v.model_velocity_lag!r} must be "
-                f"in (0, 1] or {CALIBRATED!r}")
+        names = [v.name for v in self.variants]
+        require(len(set(names)) == len(names), f"report.variants names {names} must differ")
         for name in ("latencies_s", "losses"):
             values = getattr(self, name)
             require(values and all(isinstance(x, (int, float)) and x >= 0 for x in values),
@@ -102,9 +98,9 @@ def _resolve(value: Any, lag: float) -> Any:
     return lag if value == CALIBRATED else value
 
 
-def digital_model(variant: Variant, cfg: ReportConfig, lag: float) -> dict[str, Any]:
-    """F1-F9 of the variant's policy in FlockingEnv with its digital model on the layouts."""
-    model_lag = _resolve(variant.model_velocity_lag, lag)
+def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float) -> dict[str, Any]:
+    """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` on the
+    layouts."""
     flight = LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles)
     task = flight.configs()[1].task().replace(velocity_lag=model_lag)
     layouts = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(cfg.layouts)])
@@ -158,11 +154,16 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
     report = {"config": asdict(cfg), "velocity_lag": lag, "calibration": calibration,
               "threads": torch.get_num_threads(), "variants": {}}
     for variant in cfg.variants:
-        entry = {"policy": variant.policy, "digital_model": digital_model(variant, cfg, lag),
+        entry = {"policy": variant.policy, "twin": variant.twin,
+                 "digital_model": {"task_model": digital_model(variant, cfg, 1.0),
+                                   CALIBRATED: digital_model(variant, cfg, lag)},
                  "fleet": []}
         report["variants"][variant.name] = entry
-        print(f"{variant.name}: digital model F1 "
-              f"{entry['digital_model']['metrics']['F1_arrival_rate']['mean']:.3f}", flush=True)
+        print(f"{variant.name}: digital model F1 task model "
+              f"{entry['digital_model']['task_model']['metrics']['F1_arrival_rate']['mean']:.3f}"
+              f", calibrated "
+              f"{entry['digital_model'][CALIBRATED]['metrics']['F1_arrival_rate']['mean']:.3f}",
+              flush=True)
         for latency in cfg.latencies_s:
             for loss in cfg.losses:
                 flights = fleet_flights(variant, cfg, lag, latency, loss)
@@ -200,14 +201,17 @@ def markdown(report: dict[str, Any]) -> str:
                       f"links): alpha {c['alpha']:.4f} (time constant {c['time_constant_s']:.2f}"
                       f" s); held-out prediction error one step ahead "
                       f"{c['one_step']['task_model']:.5f} -> {c['one_step']['calibrated']:.5f} "
-                      f"(ratio {c['one_step']['ratio']:.3f}), {c['horizon_steps']} steps ahead "
-                      f"{c[str(c['horizon_steps']) + '_steps']['task_model']:.5f} -> "
-                      f"{c[str(c['horizon_steps']) + '_steps']['calibrated']:.5f}"]
+                      f"(ratio {c['one_step']['ratio']:.3f}); fitted {c['horizon_steps']} "
+                      f"step(s) ahead"]
     for name, entry in report["variants"].items():
-        dm = entry["digital_model"]["metrics"]
-        lines += ["", f"## {name} (`{entry['policy']}`)", "",
-                  f"Digital model (velocity lag {entry['digital_model']['velocity_lag']:.4g}): "
-                  + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(dm, m))}" for m in SHOWN), "",
+        lines += ["", f"## {name} (`{entry['policy']}`, twin {json.dumps(entry['twin'])})", ""]
+        for model, label in (("task_model", "task's model"), (CALIBRATED, "calibrated model")):
+            d = entry["digital_model"][model]
+            lines.append(f"- digital model, {label} (velocity lag {d['velocity_lag']:.4g}): "
+                         + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(d['metrics'], m))}"
+                                     for m in SHOWN))
+        dm = entry["digital_model"][CALIBRATED]["metrics"]
+        lines += ["", "On the fleet (F1 gap: fleet minus calibrated digital model):", "",
                   "| latency | loss | F1 | F3 | F6 | F7 | F1 gap | prediction error task / "
                   "digital model |", "|---|---|---|---|---|---|---|---|"]
         for f in entry["fleet"]:
@@ -241,8 +245,8 @@ def plot(report: dict[str, Any], path: Path) -> None:
             ax.plot([f["latency_s"] * 1e3 for f in rows],
                     [f["metrics"]["F1_arrival_rate"]["mean"] for f in rows], "o-", color=color,
                     label=f"{name}: fleet")
-            ax.axhline(entry["digital_model"]["metrics"]["F1_arrival_rate"]["mean"],
-                       color=color, ls=":", label=f"{name}: digital model")
+            ax.axhline(entry["digital_model"][CALIBRATED]["metrics"]["F1_arrival_rate"]["mean"],
+                       color=color, ls=":", label=f"{name}: calibrated digital model")
         ax.set_title(f"loss {loss:.0%}")
         ax.set_xlabel("one-way latency (ms)")
         ax.set_ylim(-0.02, 1.02)

@@ -82,6 +82,7 @@ class TwinConfig:
     velocity_lag: float = 1.0  # the digital model's velocity response (1: the task's instant one)
     calibrate_after_steps: int = 0  # fit velocity_lag to the telemetry after this many control
     # steps and use it from then on (0: never)
+    calibration_horizon_steps: int = 1  # the fit minimises the prediction error this far ahead
     predict_with_model: bool = False  # mirror each UAV where the digital model puts it when the
     # next set-point reaches it (under the set-points in flight); False: the filter's estimate now
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -117,6 +118,10 @@ class TwinConfig:
                 f"twin.velocity_lag={self.velocity_lag!r} must be in (0, 1]")
         require(isinstance(self.calibrate_after_steps, int) and self.calibrate_after_steps >= 0,
                 f"twin.calibrate_after_steps={self.calibrate_after_steps!r} must be an int >= 0")
+        require(isinstance(self.calibration_horizon_steps, int)
+                and self.calibration_horizon_steps >= 1,
+                f"twin.calibration_horizon_steps={self.calibration_horizon_steps!r} must be an "
+                f"int >= 1")
         require(isinstance(self.predict_with_model, bool),
                 f"twin.predict_with_model={self.predict_with_model!r} must be true or false")
         require(isinstance(self.desync_samples, int) and self.desync_samples >= 1,
@@ -302,7 +307,7 @@ class TwinServer:
         vel = self.scale.ned_vel_to_task(np.array(values[3:]))
         uav.down_m = message.z
         self._record_sample(uav, Sample(self.scale.to_task_time(sample_time), pos, vel))
-        innovation = uav.track.update(sample_time, pos, vel)
+        innovation = uav.track.update(self.scale.to_task_time(sample_time), pos, vel)
         if innovation is None:  # older than the state: the offset moved under it
             self.events.log("out_of_order_sample", uav=uav.index, stamp_ms=stamp,
                             newest_ms=uav.newest_stamp_ms)
@@ -346,7 +351,8 @@ class TwinServer:
         """Fit the digital model's velocity lag to the telemetry so far and use it."""
         try:
             result = calibrate({u.index: u.samples_log for u in self.uavs},
-                               {u.index: u.commands_log for u in self.uavs}, self.task.dt)
+                               {u.index: u.commands_log for u in self.uavs}, self.task.dt,
+                               self.cfg.calibration_horizon_steps)
         except ValueError as error:
             self.events.log("calibration_failed", reason=str(error))
             return
@@ -355,6 +361,11 @@ class TwinServer:
         self.mirror = self._make_mirror()
         self.events.log("calibrated", **{k: round(v, 6) if isinstance(v, float) else v
                                          for k, v in result.items()})
+
+    def _track_seconds(self, uav: TwinUAV) -> float:
+        """When `uav`'s newest sample was taken, on the twin's clock (the filter runs in task
+        time, as its velocities are task units per task second)."""
+        return self.scale.to_seconds(uav.track.time)
 
     # ------------------------------------------------------------------ control step
     def _mirror_state(self, now: float) -> TensorDict:
@@ -369,14 +380,14 @@ class TwinServer:
                 pos.append(uav.track.x[:2].copy())
                 vel.append(np.zeros(2))
             elif self.cfg.predict_with_model and uav.commands_log.times:
-                t0 = self.scale.to_task_time(uav.track.time)
+                t0 = uav.track.time
                 t1 = self.scale.to_task_time(now) + uav.commands_log.delay
                 p, v = predict(uav.track.x[:2], uav.track.x[2:], t0, t1, uav.commands_log,
                                self.velocity_lag, self.task.dt)
                 pos.append(p)
                 vel.append(v)
             else:
-                x, _ = uav.track.predict(now)
+                x, _ = uav.track.predict(self.scale.to_task_time(now))
                 pos.append(x[:2])
                 vel.append(x[2:])
         td = self.layout.clone()
@@ -400,7 +411,7 @@ class TwinServer:
     def control_step(self) -> dict[str, Any]:
         now = self.now()
         for uav in self.uavs:
-            age = math.inf if uav.track.time is None else now - uav.track.time
+            age = math.inf if uav.track.time is None else now - self._track_seconds(uav)
             stale = age > self.cfg.stale_after_s
             if uav.status != dyn.FLYING:  # done: never commanded again, its silence is no event
                 uav.stale, uav.predicted_pos = stale, None
@@ -413,13 +424,13 @@ class TwinServer:
                 uav.acquired = True
             uav.stale = stale
             if uav.predicted_pos is not None and not stale:
-                x, _ = uav.track.predict(now)
+                x, _ = uav.track.predict(self.scale.to_task_time(now))
                 uav.model_errors.append(float(np.linalg.norm(x[:2] - uav.predicted_pos)))
             uav.predicted_pos = None
         state = self._mirror_state(now)
         obs = self.mirror.reset(state, set_state=True, set_motion=True)
         tick = {"t": round(now, 3),
-                "age_s": [None if u.track.time is None else round(now - u.track.time, 3)
+                "age_s": [None if u.track.time is None else round(now - self._track_seconds(u), 3)
                           for u in self.uavs],
                 "stale": [u.stale for u in self.uavs],
                 "innovation": [u.track.last_innovation for u in self.uavs],
@@ -458,7 +469,7 @@ class TwinServer:
                               "t": uav.commands_log.times[-1],
                               "command": vel[0, uav.index].tolist()})
             uav.commands += 1
-            uav.max_command_age_s = max(uav.max_command_age_s, now - uav.track.time)
+            uav.max_command_age_s = max(uav.max_command_age_s, now - self._track_seconds(uav))
             uav.predicted_pos = predicted_pos[uav.index]
             tick["commanded"].append(uav.index)
         return self._keep(tick)
