@@ -139,21 +139,27 @@ def restore(experiment: "Experiment", path: str | Path) -> Path:
     return checkpoint_path
 
 
-def init_networks(experiment: "Experiment", path: str | Path) -> Path:
-    """Start `experiment` from the algorithm state (networks, target networks, optimizers) of
-    the checkpoint at `path` (or the newest of a run folder); its buffer, envs, counters and
-    schedules stay new. Fine-tuning, e.g. on the digital twin's calibrated model."""
+def load_algorithm_state(algorithm, path: str | Path) -> Path:
+    """Load the algorithm state (networks, target networks, optimizers) of the checkpoint at
+    `path` (or the newest of a run folder) into `algorithm`, and nothing else."""
     checkpoint_path = find_checkpoint(path)
     saved = {}
     ck = Checkpoint(run=_StateHolder(dict, saved.update))
     ck.register_adapter(_StateHolder, StateDictCheckpointAdapter(payload_format="torch"))
     ck.load(checkpoint_path, components=["run"], strict="ignore", tensor_load_kwargs=LOAD_KWARGS)
+    algorithm.load_state_dict(saved["algorithm"])
+    return checkpoint_path
+
+
+def init_networks(experiment: "Experiment", path: str | Path) -> Path:
+    """Start `experiment` from the algorithm state of the checkpoint at `path`; its buffer,
+    envs, counters and schedules stay new. Fine-tuning, e.g. on the digital twin's calibrated
+    model."""
     try:
-        experiment.algorithm.load_state_dict(saved["algorithm"])
+        return load_algorithm_state(experiment.algorithm, path)
     except (KeyError, RuntimeError, ValueError) as error:
         raise ValueError(f"init_from={str(path)!r}: its algorithm state does not fit "
                          f"{experiment.cfg.algo_name} with this config ({error})") from error
-    return checkpoint_path
 
 
 @dataclass
@@ -167,8 +173,8 @@ class TrainedPolicy:
     config: TrainConfig
 
 
-def build_actor(cfg: TrainConfig, device: str | torch.device = "cpu") -> torch.nn.Module:
-    """The (untrained) deterministic actor of `cfg`'s algorithm."""
+def build_algorithm(cfg: TrainConfig, device: str | torch.device = "cpu"):
+    """`cfg`'s algorithm, untrained, without an env (its sizes from the config)."""
     from flock_torchrl.algorithms.common import TrainingHyperparameters
     from flock_torchrl.envs.factory import env_info_for
 
@@ -176,9 +182,13 @@ def build_actor(cfg: TrainConfig, device: str | torch.device = "cpu") -> torch.n
     exp = cfg.experiment
     hparams = TrainingHyperparameters(exp.gamma, exp.actor_lr, exp.critic_lr, exp.tau,
                                       exp.total_frames, exp.max_grad_norm)
-    algorithm = cfg.algorithm_class()(cfg.algorithm_config(), env_info, hparams,
-                                      torch.device(device))
-    return algorithm.policy
+    return cfg.algorithm_class()(cfg.algorithm_config(), env_info, hparams,
+                                 torch.device(device))
+
+
+def build_actor(cfg: TrainConfig, device: str | torch.device = "cpu") -> torch.nn.Module:
+    """The (untrained) deterministic actor of `cfg`'s algorithm."""
+    return build_algorithm(cfg, device).policy
 
 
 def load_trained_policy(path: str | Path, device: str | torch.device = "cpu") -> TrainedPolicy:

@@ -122,3 +122,43 @@ def test_bad_twin_calibration_settings_are_named():
         fly(LockstepFlight(**SHORT, twin={"velocity_lag": 1.5}))
     with pytest.raises(TwinConfigError, match="calibrate_after_steps"):
         fly(LockstepFlight(**SHORT, twin={"calibrate_after_steps": -1}))
+
+
+def test_continual_update_fine_tunes_the_policy_in_service(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from flock_torchrl import CONF_DIR
+    from flock_torchrl.config import train_config_from_hydra
+    from flock_torchrl.train import run as train
+
+    overrides = ["env.n_agents=3", "env.num_envs=8", "experiment.total_frames=512",
+                 "experiment.frames_per_batch=128", "experiment.warmup_frames=256",
+                 "experiment.updates_per_batch=2", "experiment.batch_size=64",
+                 "experiment.buffer_size=4000", "experiment.eval_every_frames=512",
+                 "experiment.eval_episodes=2", "experiment.checkpoint_every_frames=512",
+                 "experiment.final_eval=false", "experiment.max_wall_minutes=null"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = train_config_from_hydra(compose("config", overrides=overrides))
+    train(cfg, tmp_path / "run")
+    served_before = torch.load(tmp_path / "run" / "policy.pt", weights_only=False)["actor"]
+    result = fly(LockstepFlight(**SHORT, policy=str(tmp_path / "run"), twin={
+        "continual": {"checkpoint": str(tmp_path / "run"), "warmup": 30, "batch_size": 32,
+                      "push_every_steps": 1}}))
+    twin = result["twin_server"]
+    summary = result["twin"]["continual"]
+    commanded = sum(len(t["commanded"]) for t in twin.ticks[:-1])
+    assert 0 < summary["transitions"] <= commanded  # one per UAV commanded and fresh after
+    assert summary["updates"] >= 20
+    assert summary["pushes"] == summary["updates"]  # one update and one push per step
+    assert result["twin"]["events"]["policy_updated"] == summary["pushes"]
+    served = twin.policy.module.state_dict()
+    learned = twin.learner.algorithm.policy.state_dict()
+    assert any(not torch.equal(served[k], served_before[k]) for k in served)
+    assert all(torch.equal(served[k], learned[k]) for k in served)  # the last push
+
+
+def test_continual_update_needs_a_trained_policy():
+    with pytest.raises(TwinConfigError, match="needs mode=central and a trained policy"):
+        fly(LockstepFlight(**SHORT, twin={"continual": {"checkpoint": "/tmp"}}))
+    with pytest.raises(TwinConfigError, match="continual.warmup"):
+        fly(LockstepFlight(**SHORT, twin={"continual": {"warmup": -1}}))

@@ -38,10 +38,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.envs.flocking import FlockingEnv
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY, NEIGHBOUR_OBS
+from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.calibration import CommandLog, Sample, calibrate, predict
 from flock_torchrl.twin.config import config_from_cli, run_until_stopped
+from flock_torchrl.twin.continual import ContinualConfig, ContinualLearner
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, Encoder,
@@ -85,6 +87,7 @@ class TwinConfig:
     calibration_horizon_steps: int = 1  # the fit minimises the prediction error this far ahead
     predict_with_model: bool = False  # mirror each UAV where the digital model puts it when the
     # next set-point reaches it (under the set-points in flight); False: the filter's estimate now
+    continual: ContinualConfig = field(default_factory=ContinualConfig)  # online fine-tuning
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     scale: TwinScale = field(default_factory=TwinScale)
 
@@ -178,6 +181,14 @@ class TwinServer:
         self.events = events or EventLog("twin", out / "events.jsonl" if out else None)
         self.layout = layouts_td(self.task, 1, cfg.layout_seed)
         self.policy = load_policy(cfg.policy, self.task) if cfg.mode == "central" else None
+        self.learner = None
+        if cfg.continual.checkpoint is not None:
+            require(self.policy is not None and isinstance(self.policy.module, torch.nn.Module)
+                    and cfg.policy not in POLICY_NAMES,
+                    f"twin.continual.checkpoint={cfg.continual.checkpoint!r} needs mode=central "
+                    f"and a trained policy (twin.policy={cfg.policy!r}, mode={cfg.mode!r})")
+            self.learner = ContinualLearner(cfg.continual, self.policy.module, self.task)
+        self._flown: tuple | None = None  # the last step's (observation, action, state, used)
         self.history: deque[torch.Tensor] = deque(
             maxlen=self.policy.history_length if self.policy else 1)
         self.velocity_lag = cfg.velocity_lag
@@ -441,8 +452,9 @@ class TwinServer:
             self._relay(state, tick, now)
         if self.policy is None:
             return self._keep(tick)
+        seen = self._with_history(obs.clone())
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = self.policy.module(self._with_history(obs.clone())).get(("agents", "action"))
+            action = self.policy.module(seen).get(("agents", "action"))
         task = self.task
         heading = obs.get(("agents", "heading"))
         if task.action_mode == "heading":
@@ -472,7 +484,29 @@ class TwinServer:
             uav.max_command_age_s = max(uav.max_command_age_s, now - self._track_seconds(uav))
             uav.predicted_pos = predicted_pos[uav.index]
             tick["commanded"].append(uav.index)
+        if self.learner is not None:
+            self._learn(seen, action, state, tick)
         return self._keep(tick)
+
+    def _learn(self, seen: TensorDict, action: torch.Tensor, state: TensorDict,
+               tick: dict[str, Any]) -> None:
+        """Continual update: the transition of the last step's commanded UAVs that are fresh
+        now goes to the learner; its updates; weights pushed to the policy in service."""
+        if self._flown is not None:
+            obs, last_action, last_state, commanded = self._flown
+            fresh = torch.tensor([[not u.stale for u in self.uavs]])
+            used = commanded & fresh
+            obs.set(("agents", "status"),  # others are no transition: not flying for the learner
+                    torch.where(used, obs.get(("agents", "status")), dyn.ARRIVED))
+            self.learner.add(obs, last_action, last_state, seen, state)
+        commanded = torch.zeros(1, len(self.uavs), dtype=torch.bool)
+        commanded[0, tick["commanded"]] = True
+        self._flown = (seen.select("agents").clone(), action.clone(), state, commanded)
+        with torch.enable_grad():  # control_step runs without
+            pushed = self.learner.step()
+        if pushed:
+            self.events.log("policy_updated", updates=self.learner.updates,
+                            transitions=len(self.learner.buffer), **self.learner.last_losses)
 
     def _relay(self, state: TensorDict, tick: dict[str, Any], now: float) -> None:
         """Onboard mode: send each flying UAV the twin's estimates of the others (`state`,
@@ -568,6 +602,7 @@ class TwinServer:
                   for k in ("task_model", "digital_model")}
         return {"mode": self.cfg.mode, "policy": self.cfg.policy, "run_s": self.now(),
                 "velocity_lag": self.velocity_lag, "calibration": self.calibration,
+                "continual": self.learner.summary() if self.learner is not None else None,
                 "prediction_error": pooled,
                 "ticks": len(self.ticks), "events": dict(self.events.counts),
                 "uavs": [{"samples": u.samples, "commands": u.commands, "relays": u.relays,
