@@ -87,7 +87,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
                                          twin={"velocity_lag": "calibrated",
                                                "predict_with_model": True})],
                        latencies_s=[0.0, 0.1], losses=[0.0], layouts=2, n_agents=3,
-                       calibration_layouts=1, fleet={"max_steps": 60})
+                       calibration_layouts=1, calibration_seed=2, fleet={"max_steps": 60})
     report = run(cfg, tmp_path)
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["velocity_lag"] == report["velocity_lag"] == report["calibration"]["alpha"]
@@ -110,6 +110,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
 @pytest.mark.parametrize("values, named", [
     ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
+    ({"fleet": {"wings": 2}}, "wings"),
     ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),
 ])
 def test_bad_report_settings_are_named(values, named):

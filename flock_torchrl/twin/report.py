@@ -10,7 +10,8 @@ Each variant is a policy and the twin's settings for its flights (e.g. the calib
 model and model-based prediction); it is flown in two digital models, the task's (instant
 velocity) and the calibrated one (the fitted velocity lag), and on the fleet. First the calibration flights (`calibration_policy`
 on `calibration_layouts`, perfect links) fit the digital model's velocity lag to the fleet's
-telemetry (calibration.py), unless `velocity_lag` is given. Every link setting applies to both
+telemetry (calibration.py); `velocity_lag`, if given, is used instead of the fitted value
+(e.g. the value a policy was trained with). Every link setting applies to both
 directions of every UAV's link; each flight's links are seeded by its layout.
 """
 
@@ -57,10 +58,12 @@ class ReportConfig:
     layout_seed: int = 700000  # layouts layout_seed .. layout_seed + layouts - 1
     n_agents: int = 6
     n_obstacles: int = 6
-    velocity_lag: float | None = None  # the calibrated lag; null: fit it by calibration flights
+    velocity_lag: float | None = None  # the digital model's lag; null: the calibration's
     calibration_policy: str = "apf_spread"
-    calibration_layouts: int = 4  # seeds layout_seed - 1, - 2, ... (not among the compared)
+    calibration_layouts: int = 4  # flights of the calibration, seeds calibration_seed, + 1, ...
+    calibration_seed: int = 100
     calibration_horizon_steps: int = 1
+    scale: dict[str, Any] = field(default_factory=dict)  # TwinScale keys (fleet and twin)
     fleet: dict[str, Any] = field(default_factory=dict)  # FleetConfig keys of every flight
 
     def __post_init__(self) -> None:
@@ -77,16 +80,23 @@ class ReportConfig:
                 f"report.layouts={self.layouts!r} must be an int >= 1")
         require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
                 f"report.velocity_lag={self.velocity_lag!r} must be in (0, 1] or null")
+        for v in self.variants:  # every flight's fleet, twin and scale settings, before any
+            LockstepFlight(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
+                           policy=v.policy, scale=self.scale, fleet=self.fleet,
+                           twin={k: _resolve(x, 0.5) for k, x in v.twin.items()}).configs()
 
 
 def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
     """Fly `calibration_policy` on perfect links and fit the velocity lag to the telemetry."""
     samples, logs = {}, {}
-    seeds = [cfg.layout_seed - 1 - k for k in range(cfg.calibration_layouts)]
+    seeds = [cfg.calibration_seed + k for k in range(cfg.calibration_layouts)]
+    require(not set(seeds) & set(range(cfg.layout_seed, cfg.layout_seed + cfg.layouts)),
+            f"report.calibration_seed={cfg.calibration_seed!r}: the calibration layouts must "
+            f"not be among the compared ones")
     for seed in seeds:
         twin = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
                                   layout_seed=seed, policy=cfg.calibration_policy,
-                                  fleet=cfg.fleet))["twin_server"]
+                                  scale=cfg.scale, fleet=cfg.fleet))["twin_server"]
         for uav in twin.uavs:
             samples[(seed, uav.index)] = uav.samples_log
             logs[(seed, uav.index)] = uav.commands_log
@@ -122,7 +132,8 @@ def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: floa
         seed = cfg.layout_seed + k
         result = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
                                     layout_seed=seed, policy=variant.policy, uplink=link,
-                                    downlink=link, link_seed=seed, fleet=cfg.fleet, twin=twin))
+                                    downlink=link, link_seed=seed, scale=cfg.scale,
+                                    fleet=cfg.fleet, twin=twin))
         task = result["twin_server"].task
         trajectories.append(result["trajectory"])
         per_layout.append(result["fleet"]["metrics"]["F1_arrival_rate"]["mean"])
@@ -143,14 +154,11 @@ def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: floa
 def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
-    calibration = None
-    if cfg.velocity_lag is None:
-        calibration = calibration_flights(cfg)
-        lag = calibration["alpha"]
-        print(f"calibration: velocity_lag {lag:.4f}, one-step error ratio "
-              f"{calibration['one_step']['ratio']:.3f}", flush=True)
-    else:
-        lag = cfg.velocity_lag
+    calibration = calibration_flights(cfg)
+    lag = calibration["alpha"] if cfg.velocity_lag is None else cfg.velocity_lag
+    print(f"calibration: velocity_lag {calibration['alpha']:.4f}, one-step error ratio "
+          f"{calibration['one_step']['ratio']:.3f}; the digital model's lag {lag:.4f}",
+          flush=True)
     report = {"config": asdict(cfg), "velocity_lag": lag, "calibration": calibration,
               "threads": torch.get_num_threads(), "variants": {}}
     for variant in cfg.variants:

@@ -1,0 +1,29 @@
+# python -m flock_torchrl.twin.report --config conf/twin/report.yaml --out results/twin/sim_to_real
+# (flock_torchrl/twin/report.py). Lockstep flights: reproducible, independent of machine load.
+latencies_s: [0.0, 0.05, 0.1, 0.2]  # one-way, both directions of every UAV's link
+losses: [0.0, 0.01, 0.05]            # i.i.d. loss, both directions
+layouts: 6                           # flights per variant and link setting, seeds layout_seed ..
+layout_seed: 700000
+n_agents: 6
+n_obstacles: 6
+# The flock flies the task at half speed (one task second = 2 s, v_max = 0.75 m/s): at
+# seconds_per_unit 1 the Crazyflie's response lag (about 4 task steps) leaves apf_spread 0.33 of
+# its FlockingEnv F1 with exact state and no network (docs/digital_twin.md).
+scale: {seconds_per_unit: 2.0}
+calibration_policy: apf_spread       # flown on perfect links to fit the digital model's lag
+calibration_layouts: 4
+calibration_seed: 100
+calibration_horizon_steps: 1         # fit the lag to predict the next telemetry sample
+velocity_lag: 0.128                  # the lag the twin-trained policy was trained with (the fit of
+                                     # these calibration flights when it was made); null: the fit
+variants:
+  - {name: apf_spread, policy: apf_spread}
+  - name: apf_spread_twin
+    policy: apf_spread
+    twin: {velocity_lag: calibrated, predict_with_model: true}
+  - name: bcddpg_task_trained
+    policy: results/train_r200/bcddpg_seed2_best.pt
+    twin: {velocity_lag: calibrated, predict_with_model: true}
+  - name: bcddpg_twin_trained
+    policy: results/twin/bcddpg_twin_seed2_best.pt
+    twin: {velocity_lag: calibrated, predict_with_model: true}
