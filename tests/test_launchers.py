@@ -35,3 +35,27 @@ def test_slurm_preset_composes_with_the_project_defaults():
     launcher = cfg.hydra.launcher
     assert launcher._target_.endswith("SlurmLauncher")
     assert (launcher.timeout_min, launcher.cpus_per_task) == (60, 2)
+
+
+def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
+    """launch/sweep_agents.sh with its knobs at a tiny budget: one run per N, each N's policies
+    evaluated at that N."""
+    import json
+    import os
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "launch" / "sweep_agents.sh"
+    env = {**os.environ, "SEEDS": "0", "ALGOS": "ddpg", "AGENTS": "3,4", "JOBS": "2",
+           "EVAL": "episodes=3 n_obstacles=[2] scene_obstacles=2 save_trajectories=false",
+           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
+    out = tmp_path / "agents"
+    result = subprocess.run(["bash", str(script), str(out), *TINY, "experiment.total_frames=256"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    runs = sorted(p.name for p in (out / "runs").iterdir() if (p / "policy.pt").exists())
+    assert runs == ["0_ddpg_n3_seed0", "1_ddpg_n4_seed0"]
+    for n in (3, 4):
+        saved = json.loads((out / f"eval_n{n}" / "metrics.json").read_text())
+        assert saved["config"]["n_agents"] == n
+        assert set(saved["metrics"]) == {"ddpg_seed0", "apf_tight", "apf_spread"}
+        assert saved["config"]["policies"][0].endswith(f"_ddpg_n{n}_seed0")
