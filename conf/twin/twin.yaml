@@ -21,6 +21,20 @@ duration_s: 60.0         # the twin stops after this long ...
 done_linger_s: 0.5       # ... or this long after every UAV reported arrived or collided
 out_dir: null            # events.jsonl, ticks.jsonl, summary.json (null: nothing written)
 ready_file: null         # {"ports": [...]} written once the sockets are bound
+velocity_lag: 1.0        # the digital model's velocity response per task step (1: the task's instant one;
+                         # < 1: FlockingEnv's first-order lag, e.g. a calibration's fit)
+calibrate_after_steps: 0 # fit velocity_lag to the telemetry after this many control steps (0: never)
+calibration_horizon_steps: 1 # ... minimising the prediction error this many task steps ahead
+predict_with_model: false # mirror each UAV where the digital model puts it when the next set-point
+                         # arrives (half the TIMESYNC round trip on), under the set-points in flight;
+                         # false: the Kalman filter's constant-velocity estimate at the present
+continual:               # continual update of a trained policy on flown transitions (twin/continual.py)
+  checkpoint: null       # the policy's training run or checkpoint (critic, optimizers); null: off
+  updates_per_step: 1    # optimizer updates per control step
+  batch_size: 256        # agent transitions per update
+  buffer_size: 100000    # agent transitions kept
+  warmup: 300            # agent transitions before the first update
+  push_every_steps: 20   # control steps between copies of the updated actor into the policy in service
 estimator:               # constant-velocity Kalman filter (flock_torchrl/twin/estimator.py)
   accel_std: 2.0         # task units/s^2 of white-noise acceleration
   position_std: 0.002    # task units, std of a reported position
