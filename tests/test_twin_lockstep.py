@@ -125,7 +125,8 @@ def test_bad_twin_calibration_settings_are_named():
         fly(LockstepFlight(**SHORT, twin={"calibrate_after_steps": -1}))
 
 
-def test_continual_update_fine_tunes_the_policy_in_service(tmp_path):
+@pytest.mark.parametrize("source", ["run", "learner_state"])
+def test_continual_update_fine_tunes_the_policy_in_service(source, tmp_path):
     from hydra import compose, initialize_config_dir
 
     from flock_torchrl import CONF_DIR
@@ -142,8 +143,14 @@ def test_continual_update_fine_tunes_the_policy_in_service(tmp_path):
         cfg = train_config_from_hydra(compose("config", overrides=overrides))
     train(cfg, tmp_path / "run")
     served_before = torch.load(tmp_path / "run" / "policy.pt", weights_only=False)["actor"]
+    learner = tmp_path / "run"
+    if source == "learner_state":  # the small file: algorithm state without the replay buffer
+        from flock_torchrl.twin.continual import save_learner_state
+
+        learner = save_learner_state(tmp_path / "run", tmp_path / "learner.pt")
+        assert learner.stat().st_size < 5e6
     result = fly(LockstepFlight(**SHORT, policy=str(tmp_path / "run"), twin={
-        "continual": {"checkpoint": str(tmp_path / "run"), "warmup": 30, "batch_size": 32,
+        "continual": {"checkpoint": str(learner), "warmup": 30, "batch_size": 32,
                       "push_every_steps": 1}}))
     twin = result["twin_server"]
     summary = result["twin"]["continual"]

@@ -12,8 +12,10 @@ optimizers restored from its checkpoint, the actor from the policy in service) t
 
 from __future__ import annotations
 
+import argparse
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -21,8 +23,8 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from flock_torchrl import dynamics as dyn
-from flock_torchrl.checkpoint import (build_algorithm, find_checkpoint, load_algorithm_state,
-                                     read_saved_config)
+from flock_torchrl.checkpoint import (LOAD_KWARGS, build_algorithm, find_checkpoint,
+                                     load_algorithm_state, read_saved_config)
 from flock_torchrl.config import train_config_from_hydra
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.scale import TwinConfigError, require
@@ -30,7 +32,8 @@ from flock_torchrl.twin.scale import TwinConfigError, require
 
 @dataclass
 class ContinualConfig:
-    checkpoint: str | None = None  # the served policy's training run or checkpoint (null: off)
+    checkpoint: str | None = None  # the served policy's training run, checkpoint or learner
+    # state file (save_learner_state; null: off)
     updates_per_step: int = 1  # optimizer updates per control step
     batch_size: int = 256  # agent transitions per update
     buffer_size: int = 100000
@@ -70,8 +73,13 @@ class ContinualLearner:
     """Fine-tunes `served` (the policy module in service) on flown transitions."""
 
     def __init__(self, cfg: ContinualConfig, served: torch.nn.Module, task: TaskConfig):
-        checkpoint = find_checkpoint(cfg.checkpoint)
-        train_cfg = train_config_from_hydra(read_saved_config(checkpoint))
+        path = Path(cfg.checkpoint).expanduser()
+        if path.is_file():  # a learner state file (save_learner_state)
+            saved = torch.load(path, map_location="cpu", **LOAD_KWARGS)
+            train_cfg, state = train_config_from_hydra(saved["config"]), saved["algorithm"]
+        else:
+            checkpoint = find_checkpoint(path)
+            train_cfg, state = train_config_from_hydra(read_saved_config(checkpoint)), None
         if train_cfg.env.kind != "flocking":
             raise TwinConfigError(f"twin.continual.checkpoint={cfg.checkpoint!r} was trained on "
                                   f"env.kind={train_cfg.env.kind!r}; the twin mirrors the "
@@ -82,7 +90,10 @@ class ContinualLearner:
             raise TwinConfigError(f"twin.continual.checkpoint={cfg.checkpoint!r}: "
                                   f"{train_cfg.algo_name} is on-policy; continual update needs "
                                   f"an off-policy algorithm (bcddpg, ddpg, td3, maddpg)")
-        load_algorithm_state(self.algorithm, checkpoint)
+        if state is None:
+            load_algorithm_state(self.algorithm, checkpoint)
+        else:
+            self.algorithm.load_state_dict(state)
         try:
             self.algorithm.policy.load_state_dict(served.state_dict())
         except RuntimeError as error:
@@ -131,3 +142,31 @@ class ContinualLearner:
                 "update_ms_mean": 1e3 * self.update_seconds / self.updates if self.updates
                 else None, "last_losses": self.last_losses}
 
+
+
+def save_learner_state(run: str | Path, out: str | Path) -> Path:
+    """The algorithm state (networks, targets, optimizers) and config of a training run's
+    checkpoint, without its replay buffer: a small file `continual.checkpoint` accepts."""
+    checkpoint = find_checkpoint(run)
+    config = read_saved_config(checkpoint)
+    algorithm = build_algorithm(train_config_from_hydra(config))
+    load_algorithm_state(algorithm, checkpoint)
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    torch.save({"config": config, "algorithm": algorithm.state_dict(), "source": str(checkpoint)},
+               tmp)
+    tmp.replace(out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="save a training run's learner state (no "
+                                     "replay buffer) for the twin's continual update")
+    parser.add_argument("run", help="a training run folder or checkpoint")
+    parser.add_argument("out", help="the .pt file to write")
+    args = parser.parse_args(argv)
+    print(save_learner_state(args.run, args.out))
+
+
+if __name__ == "__main__":
+    main()
