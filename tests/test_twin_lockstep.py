@@ -163,6 +163,14 @@ def test_continual_update_fine_tunes_the_policy_in_service(source, tmp_path):
     learned = twin.learner.algorithm.policy.state_dict()
     assert any(not torch.equal(served[k], served_before[k]) for k in served)
     assert all(torch.equal(served[k], learned[k]) for k in served)  # the last push
+    # the next mission goes on with the same learner: its weights fly, its buffer grows
+    flight = LockstepFlight(**{**SHORT, "layout_seed": 3}, policy=str(tmp_path / "run"),
+                            twin={"continual": {"checkpoint": str(learner), "warmup": 30,
+                                                "batch_size": 32, "push_every_steps": 1}})
+    again = fly(flight, twin.learner)
+    assert again["twin_server"].learner is twin.learner
+    assert again["twin"]["continual"]["updates"] > summary["updates"]
+    assert again["twin"]["continual"]["transitions"] > summary["transitions"]
 
 
 def test_continual_update_needs_a_trained_policy():

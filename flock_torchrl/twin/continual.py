@@ -107,6 +107,11 @@ class ContinualLearner:
         self.update_seconds = 0.0
         self.last_losses: dict[str, float] = {}
 
+    def serve(self, served: torch.nn.Module) -> None:
+        """Go on with another module in service (a new flight's): it gets the learner's actor."""
+        self.served = served
+        served.load_state_dict(self.algorithm.policy.state_dict())
+
     def add(self, obs: TensorDictBase, action: torch.Tensor, state: TensorDictBase,
             next_obs: TensorDictBase, next_state: TensorDictBase) -> int:
         """One step's transitions (`obs` with its neighbour window, as the policy saw it);

@@ -46,9 +46,9 @@ class _LockstepFleet(Fleet):
 
 
 class _LockstepTwin(TwinServer):
-    def __init__(self, cfg: TwinConfig, links: LinkQueue, fleet: Fleet):
+    def __init__(self, cfg: TwinConfig, links: LinkQueue, fleet: Fleet, learner=None):
         self.links, self.fleet = links, fleet
-        super().__init__(cfg)
+        super().__init__(cfg, learner=learner)
 
     def now(self) -> float:
         return self.fleet.clock + CLOCK_EPSILON_S
@@ -85,15 +85,16 @@ class LockstepFlight:
         return fleet, twin, links
 
 
-def fly(flight: LockstepFlight) -> dict[str, Any]:
+def fly(flight: LockstepFlight, learner=None) -> dict[str, Any]:
     """Fly `flight` to its end on the simulated clock; the fleet's summary (with `metrics`,
     F1-F9 of its true trajectory), the twin's summary, the links' counts, the fleet's
     `trajectory` (`[1, T + 1]`, `STATE_KEYS`) and the `twin_server` itself (its UAVs' telemetry
-    and set-point logs are what calibration reads)."""
+    and set-point logs are what calibration reads). `learner`: the twin's continual learner
+    of an earlier flight (`twin_server.learner`) to go on with."""
     fleet_cfg, twin_cfg, links_cfg = flight.configs()
     links = LinkQueue(links_cfg)
     fleet = _LockstepFleet(fleet_cfg, links)
-    twin = _LockstepTwin(twin_cfg, links, fleet)
+    twin = _LockstepTwin(twin_cfg, links, fleet, learner)
     fleet.begin()
     twin.begin()
     # the fleet's clock also stamps its datagrams, so the wall-clock start of `begin` is undone

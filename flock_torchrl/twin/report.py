@@ -47,6 +47,9 @@ class Variant:
     policy: str = "apf_spread"  # a controller name or a trained run / policy.pt
     twin: dict[str, Any] = field(default_factory=dict)  # TwinConfig keys for its flights;
     # velocity_lag: calibrated puts the fitted lag there
+    # with twin.continual: the learner goes on from flight to flight of a link setting (the
+    # layouts flown one after another as missions), else each flight starts afresh
+    continual_across_flights: bool = True
 
 
 @dataclass
@@ -127,14 +130,19 @@ def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: floa
     twin = {k: _resolve(v, lag) for k, v in variant.twin.items()}
     link = LinkConfig(latency_s=latency, loss=loss)
     trajectories, per_layout, errors, events = [], [], {"task_model": [], "digital_model": []}, {}
-    task = None
+    task = learner = None
+    continual = []
     for k in range(cfg.layouts):
         seed = cfg.layout_seed + k
         result = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
                                     layout_seed=seed, policy=variant.policy, uplink=link,
                                     downlink=link, link_seed=seed, scale=cfg.scale,
-                                    fleet=cfg.fleet, twin=twin))
+                                    fleet=cfg.fleet, twin=twin), learner)
         task = result["twin_server"].task
+        if result["twin"]["continual"] is not None:
+            continual.append(result["twin"]["continual"])
+            if variant.continual_across_flights:
+                learner = result["twin_server"].learner
         trajectories.append(result["trajectory"])
         per_layout.append(result["fleet"]["metrics"]["F1_arrival_rate"]["mean"])
         for uav in result["twin_server"].uavs:
@@ -145,7 +153,7 @@ def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: floa
     mean = {k: (sum(v) / len(v) if v else None) for k, v in errors.items()}
     return {"latency_s": latency, "loss": loss,
             "metrics": evaluate_metrics(torch.cat(trajectories), task),
-            "per_layout_F1": per_layout, "twin_events": events,
+            "per_layout_F1": per_layout, "twin_events": events, "continual": continual or None,
             "prediction_error": {**mean, "samples": len(errors["task_model"]),
                                  "ratio": mean["digital_model"] / mean["task_model"]
                                  if mean["task_model"] else None}}

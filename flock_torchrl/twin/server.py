@@ -170,7 +170,10 @@ class TwinUAV:
 
 
 class TwinServer:
-    def __init__(self, cfg: TwinConfig, events: EventLog | None = None):
+    def __init__(self, cfg: TwinConfig, events: EventLog | None = None,
+                 learner: ContinualLearner | None = None):
+        """`learner`: a continual learner of an earlier flight to go on with (its actor's
+        weights fly from the start), instead of a new one from `cfg.continual`."""
         from flock_torchrl.evaluate import load_policy
 
         self.cfg = cfg
@@ -187,7 +190,11 @@ class TwinServer:
                     and cfg.policy not in POLICY_NAMES,
                     f"twin.continual.checkpoint={cfg.continual.checkpoint!r} needs mode=central "
                     f"and a trained policy (twin.policy={cfg.policy!r}, mode={cfg.mode!r})")
-            self.learner = ContinualLearner(cfg.continual, self.policy.module, self.task)
+            if learner is None:
+                learner = ContinualLearner(cfg.continual, self.policy.module, self.task)
+            else:
+                learner.serve(self.policy.module)
+            self.learner = learner
         self._flown: tuple | None = None  # the last step's (observation, action, state, used)
         self.history: deque[torch.Tensor] = deque(
             maxlen=self.policy.history_length if self.policy else 1)
