@@ -1,6 +1,7 @@
-"""The algorithms table of docs/algorithms.md from `flock-eval` outputs: F1 at each M (mean over
-seeds, +- the 95 % t interval over seeds where there are several), F3 and F7 at M = 6, for every
-over-seed row and every single policy (`--policies` to choose), as markdown.
+"""The algorithms table of docs/algorithms.md from `flock-eval` outputs of the same protocol: F1
+at each M (mean over seeds, +- the 95 % t interval over seeds at M = 6 and 10), F3 and F7 at
+M = 6, for every algorithm with several seeds (policies labelled `<name>_seed<k>`, in any of the
+folders) and the single policies of `--policies`, as markdown.
 
     python launch/algos_table.py EVAL_DIR [EVAL_DIR ...] [--policies apf_tight apf_spread]
 """
@@ -11,19 +12,22 @@ import argparse
 import json
 from pathlib import Path
 
+from flock_torchrl.report import over_seeds
+
 
 def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict]]:
-    out = []
+    """Over-seed rows of every `<name>_seed<k>` policy across the folders (report.over_seeds:
+    the mean of the seed means and its t interval), then the single policies asked for."""
+    results, protocol = {}, None
     for folder in eval_dirs:
         saved = json.loads((Path(folder) / "metrics.json").read_text())
-        out += list(saved.get("over_seeds", {}).items())
-        out += [(name, saved["metrics"][name]) for name in singles if name in saved["metrics"]]
-    seen, unique = set(), []
-    for name, by_m in out:  # the first folder naming a row gives it
-        if name not in seen:
-            seen.add(name)
-            unique.append((name, by_m))
-    return unique
+        cfg = {k: saved["config"][k] for k in ("episodes", "seed", "n_agents", "task")}
+        if protocol not in (None, cfg):
+            raise SystemExit(f"{folder}: evaluated with {cfg}, the others with {protocol}")
+        protocol = cfg
+        for label, by_m in saved["metrics"].items():
+            results.setdefault(label, by_m)  # the first folder naming a policy gives it
+    return list(over_seeds(results).items()) + [(n, results[n]) for n in singles if n in results]
 
 
 def cell(metric: dict, ci: bool) -> str:
