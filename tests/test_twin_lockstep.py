@@ -85,8 +85,9 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     cfg = ReportConfig(variants=[Variant(name="apf", policy="apf_spread"),
                                  Variant(name="apf_twin", policy="apf_spread",
                                          twin={"velocity_lag": "calibrated",
-                                               "predict_with_model": True})],
-                       latencies_s=[0.0, 0.1], losses=[0.0], layouts=2, n_agents=3,
+                                               "predict_with_model": True},
+                                         conditions=[[0.0, 0.0], [0.1, 0.0]])],
+                       latencies_s=[0.0, 0.1], losses=[0.0, 0.5], layouts=2, n_agents=3,
                        calibration_layouts=1, calibration_seed=2, fleet={"max_steps": 60})
     report = run(cfg, tmp_path)
     saved = json.loads((tmp_path / "report.json").read_text())
@@ -96,8 +97,10 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     for entry in (plain, twin):
         assert entry["digital_model"]["task_model"]["velocity_lag"] == 1.0
         assert entry["digital_model"]["calibrated"]["velocity_lag"] == report["velocity_lag"]
+    assert [(f["latency_s"], f["loss"]) for f in plain["fleet"]] == [
+        (0.0, 0.0), (0.0, 0.5), (0.1, 0.0), (0.1, 0.5)]  # the grid
+    assert [(f["latency_s"], f["loss"]) for f in twin["fleet"]] == [(0.0, 0.0), (0.1, 0.0)]
     for entry in (plain, twin):
-        assert [(f["latency_s"], f["loss"]) for f in entry["fleet"]] == [(0.0, 0.0), (0.1, 0.0)]
         for flights in entry["fleet"]:
             assert flights["metrics"]["F1_arrival_rate"]["mean"] == pytest.approx(
                 np.mean(flights["per_layout_F1"]), abs=1e-6)
@@ -111,6 +114,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
     ({"fleet": {"wings": 2}}, "wings"),
+    ({"variants": [{"name": "x", "conditions": [[0.1]]}]}, "conditions"),
     ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),
 ])
 def test_bad_report_settings_are_named(values, named):

@@ -2,7 +2,7 @@
 # (flock_torchrl/twin/report.py). Lockstep flights: reproducible, independent of machine load.
 latencies_s: [0.0, 0.05, 0.1, 0.2]  # one-way, both directions of every UAV's link
 losses: [0.0, 0.01, 0.05]            # i.i.d. loss, both directions
-layouts: 6                           # flights per variant and link setting, seeds layout_seed ..
+layouts: 4                           # flights per variant and link setting, seeds layout_seed ..
 layout_seed: 700000
 n_agents: 6
 n_obstacles: 6
@@ -16,14 +16,26 @@ calibration_seed: 100
 calibration_horizon_steps: 1         # fit the lag to predict the next telemetry sample
 velocity_lag: 0.128                  # the lag the twin-trained policy was trained with (the fit of
                                      # these calibration flights when it was made); null: the fit
+# conditions: [latency_s, loss] pairs a variant flies (null: the whole grid); a flight takes
+# 5-30 s of one core, so only bcddpg_task_trained flies the whole grid
 variants:
-  - {name: apf_spread, policy: apf_spread}
+  - {name: apf_spread, policy: apf_spread, conditions: [[0.0, 0.0], [0.1, 0.01]]}
   - name: apf_spread_twin
     policy: apf_spread
     twin: {velocity_lag: calibrated, predict_with_model: true}
+    conditions: [[0.0, 0.0], [0.1, 0.01]]
   - name: bcddpg_task_trained
     policy: results/train_r200/bcddpg_seed2_best.pt
     twin: {velocity_lag: calibrated, predict_with_model: true}
-  - name: bcddpg_twin_trained
+  - name: bcddpg_twin_trained        # fine-tuned on the calibrated model (results/twin/README.md)
     policy: results/twin/bcddpg_twin_seed2_best.pt
     twin: {velocity_lag: calibrated, predict_with_model: true}
+    conditions: [[0.0, 0.0], [0.1, 0.01]]
+  - name: bcddpg_continual           # the task-trained actor, updated as the fleet flies: the
+    policy: results/train_r200/bcddpg_seed2_best.pt   # learner (critic) of the fine-tuning run
+    twin:                            # goes on through the 4 missions of its link setting
+      velocity_lag: calibrated
+      predict_with_model: true
+      continual: {checkpoint: results/twin/bcddpg_twin_seed2_learner.pt, warmup: 300,
+                  updates_per_step: 1, batch_size: 256, push_every_steps: 20}
+    conditions: [[0.1, 0.01]]

@@ -50,6 +50,7 @@ class Variant:
     # with twin.continual: the learner goes on from flight to flight of a link setting (the
     # layouts flown one after another as missions), else each flight starts afresh
     continual_across_flights: bool = True
+    conditions: list[list[float]] | None = None  # [latency_s, loss] pairs; null: the full grid
 
 
 @dataclass
@@ -72,6 +73,12 @@ class ReportConfig:
     def __post_init__(self) -> None:
         self.variants = [v if isinstance(v, Variant) else Variant(**v) for v in self.variants]
         require(self.variants, "report.variants must name at least one variant")
+        for v in self.variants:
+            require(v.conditions is None or (v.conditions and all(
+                isinstance(c, (list, tuple)) and len(c) == 2 and c[0] >= 0 and 0 <= c[1] <= 1
+                for c in v.conditions)),
+                f"report.variants[{v.name}].conditions={v.conditions!r} must be null or a "
+                f"list of [latency_s >= 0, loss in [0, 1]]")
         names = [v.name for v in self.variants]
         require(len(set(names)) == len(names), f"report.variants names {names} must differ")
         for name in ("latencies_s", "losses"):
@@ -180,14 +187,14 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
               f", calibrated "
               f"{entry['digital_model'][CALIBRATED]['metrics']['F1_arrival_rate']['mean']:.3f}",
               flush=True)
-        for latency in cfg.latencies_s:
-            for loss in cfg.losses:
-                flights = fleet_flights(variant, cfg, lag, latency, loss)
-                entry["fleet"].append(flights)
-                print(f"  fleet at {latency * 1e3:.0f} ms, {loss:.0%} loss: F1 "
-                      f"{flights['metrics']['F1_arrival_rate']['mean']:.3f}", flush=True)
-                report["seconds"] = time.monotonic() - start
-                _write(out, report)  # as it goes: a stopped sweep keeps what it measured
+        grid = [(lat, loss) for lat in cfg.latencies_s for loss in cfg.losses]
+        for latency, loss in variant.conditions or grid:
+            flights = fleet_flights(variant, cfg, lag, latency, loss)
+            entry["fleet"].append(flights)
+            print(f"  fleet at {latency * 1e3:.0f} ms, {loss:.0%} loss: F1 "
+                  f"{flights['metrics']['F1_arrival_rate']['mean']:.3f}", flush=True)
+            report["seconds"] = time.monotonic() - start
+            _write(out, report)  # as it goes: a stopped sweep keeps what it measured
     report["seconds"] = time.monotonic() - start
     _write(out, report)
     plot(report, out / "sim_to_real_F1.png")
