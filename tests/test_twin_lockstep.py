@@ -13,7 +13,7 @@ from flock_torchrl.twin.lockstep import LockstepFlight, fly
 from flock_torchrl.twin.report import ReportConfig, Variant, run
 from flock_torchrl.twin.scale import TwinConfigError
 
-SHORT = dict(n_agents=3, max_steps=40, layout_seed=2)
+SHORT = {"n_agents": 3, "max_steps": 40, "layout_seed": 2}
 
 
 def test_a_lockstep_flight_is_reproducible_and_scored_on_the_fleets_own_state():

@@ -23,8 +23,13 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from flock_torchrl import dynamics as dyn
-from flock_torchrl.checkpoint import (LOAD_KWARGS, build_algorithm, find_checkpoint,
-                                     load_algorithm_state, read_saved_config)
+from flock_torchrl.checkpoint import (
+    LOAD_KWARGS,
+    build_algorithm,
+    find_checkpoint,
+    load_algorithm_state,
+    read_saved_config,
+)
 from flock_torchrl.config import train_config_from_hydra
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.scale import TwinConfigError, require
