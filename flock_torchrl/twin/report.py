@@ -259,7 +259,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     losses = report["config"]["losses"]
-    fig, axes = plt.subplots(1, len(losses), figsize=(4.2 * len(losses), 3.6), sharey=True,
+    fig, axes = plt.subplots(1, len(losses), figsize=(4.2 * len(losses), 4.6), sharey=True,
                              squeeze=False)
     for ax, loss in zip(axes[0], losses):
         for k, (name, entry) in enumerate(report["variants"].items()):
@@ -275,8 +275,9 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("F1 arrival rate")
-    axes[0][-1].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=7)
+    fig.tight_layout(rect=(0, 0.06 * math.ceil(len(labels) / 4) + 0.02, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
