@@ -186,3 +186,30 @@ def test_fleet_takes_relays_and_logs_bad_ones(exported):
     finally:
         sender.close()
         fleet.close()
+
+
+def test_onboard_uavs_stop_deciding_in_an_outage_hold_and_resume(exported):
+    """Onboard mode through a 1 s outage of every link (lockstep flight, simulated clock, no
+    obstacles, the flock at half speed so that it is still flying then): the
+    UAVs stop deciding once their relays are older than neighbour_timeout_s, the failsafe holds
+    them, the twin marks them stale; after the outage they decide again and fly on."""
+    from flock_torchrl.twin.links import LinkConfig
+    from flock_torchrl.twin.lockstep import LockstepFlight, fly
+
+    outage = LinkConfig(outages=[[0.5, 1.5]])
+    result = fly(LockstepFlight(n_agents=6, n_obstacles=0, max_steps=50, layout_seed=5,
+                                uplink=outage, downlink=outage, scale={"seconds_per_unit": 2.0},
+                                twin={"mode": "onboard"},
+                                fleet={"onboard_policy": str(exported),
+                                       "onboard_runtime": "torchscript"}))
+    fleet, twin = result["fleet"], result["twin"]
+    assert fleet["events"].get("failsafe_hold", 0) >= 1
+    assert fleet["events"].get("failsafe_recovered", 0) >= 1
+    assert twin["events"].get("stale", 0) >= 1 and twin["events"].get("recovered", 0) >= 1
+    assert all(u["commands"] == 0 for u in twin["uavs"])  # onboard: the twin commands nothing
+    timeout = 0.3 + 0.1  # neighbour_timeout_s, plus the task step (0.1 s at this scale)
+    for pilot in fleet["onboard"]:
+        assert pilot["decisions"] > 20
+    clocks = sorted(r["clock"] for p in result["fleet_pilots"] for r in p.records)
+    assert not [c for c in clocks if 0.5 + timeout < c < 1.5]  # no decision from stale relays
+    assert [c for c in clocks if c > 1.6]  # they decide again after the outage

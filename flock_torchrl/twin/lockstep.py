@@ -88,7 +88,8 @@ class LockstepFlight:
 def fly(flight: LockstepFlight, learner=None) -> dict[str, Any]:
     """Fly `flight` to its end on the simulated clock; the fleet's summary (with `metrics`,
     F1-F9 of its true trajectory), the twin's summary, the links' counts, the fleet's
-    `trajectory` (`[1, T + 1]`, `STATE_KEYS`) and the `twin_server` itself (its UAVs' telemetry
+    `trajectory` (`[1, T + 1]`, `STATE_KEYS`), the fleet's onboard pilots (`fleet_pilots`, their
+    `records` hold every onboard decision) and the `twin_server` itself (its UAVs' telemetry
     and set-point logs are what calibration reads). `learner`: the twin's continual learner
     of an earlier flight (`twin_server.learner`) to go on with."""
     fleet_cfg, twin_cfg, links_cfg = flight.configs()
@@ -121,7 +122,7 @@ def fly(flight: LockstepFlight, learner=None) -> dict[str, Any]:
     trajectory = fleet.trajectory()
     fleet_summary = fleet.finish()
     return {"fleet": fleet_summary, "twin": twin_summary, "links": links.summary(),
-            "trajectory": trajectory, "twin_server": twin}
+            "trajectory": trajectory, "twin_server": twin, "fleet_pilots": fleet.pilots}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -133,8 +134,8 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     flight = build(LockstepFlight, parse_overrides(args.overrides))
     result = fly(flight)
-    result.pop("twin_server")
-    result.pop("trajectory")
+    for key in ("twin_server", "trajectory", "fleet_pilots"):
+        result.pop(key)
     text = json.dumps({"flight": asdict(flight), **result}, indent=1, default=_jsonable)
     if args.out:
         out = Path(args.out)
