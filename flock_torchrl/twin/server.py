@@ -195,7 +195,7 @@ class TwinServer:
             else:
                 learner.serve(self.policy.module)
             self.learner = learner
-        self._flown: tuple | None = None  # the last step's (observation, action, state, used)
+        self._flown: tuple | None = None  # the last step's (observation, action, state, commanded)
         self.history: deque[torch.Tensor] = deque(
             maxlen=self.policy.history_length if self.policy else 1)
         self.velocity_lag = cfg.velocity_lag
