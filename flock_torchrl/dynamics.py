@@ -215,6 +215,24 @@ def reward_terms(prev_pos: torch.Tensor, pos: torch.Tensor, target_pos: torch.Te
     }
 
 
+def select_neighbours(task: TaskConfig, uav_distance: torch.Tensor,
+                      flying: torch.Tensor) -> Neighbours:
+    """The nearest flying UAVs, enough slots for both N_i (K) and the observation (K_obs)."""
+    return nearest_flying(uav_distance, flying, max(task.k_neighbours,
+                                                    task.k_observed_neighbours))
+
+
+def step_reward_terms(task: TaskConfig, prev_pos: torch.Tensor, pos: torch.Tensor,
+                      target_pos: torch.Tensor, collisions: Collisions, selected: Neighbours,
+                      active: torch.Tensor) -> dict[str, torch.Tensor]:
+    """r1-r5 `[B, N]` of a step, connectivity judged on N_i among `selected` (the neighbours
+    after the step, `select_neighbours`); `active`: flying at the start of the step."""
+    connected = connectivity_satisfied(first_neighbours(selected, task.k_neighbours),
+                                       task.d1, task.d2)
+    return reward_terms(prev_pos, pos, target_pos, collisions, connected, active, task.rewards,
+                        task.arena_half_size)
+
+
 def observation_blocks(task: TaskConfig, pos: torch.Tensor, vel: torch.Tensor,
                        heading: torch.Tensor, target_pos: torch.Tensor, obstacle_pos: torch.Tensor,
                        obstacle_radius: torch.Tensor, observed: Neighbours,

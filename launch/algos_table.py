@@ -15,7 +15,7 @@ from pathlib import Path
 from flock_torchrl.report import over_seeds
 
 
-def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict]]:
+def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict, bool]]:
     """Over-seed rows of every `<name>_seed<k>` policy across the folders (report.over_seeds:
     the mean of the seed means and its t interval), then the single policies asked for."""
     results, protocol = {}, None
@@ -27,7 +27,8 @@ def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict]]:
         protocol = cfg
         for label, by_m in saved["metrics"].items():
             results.setdefault(label, by_m)  # the first folder naming a policy gives it
-    return list(over_seeds(results).items()) + [(n, results[n]) for n in singles if n in results]
+    return ([(name, by_m, True) for name, by_m in over_seeds(results).items()]
+            + [(name, results[name], False) for name in singles if name in results])
 
 
 def cell(metric: dict, ci: bool) -> str:
@@ -36,12 +37,11 @@ def cell(metric: dict, ci: bool) -> str:
 
 def table(eval_dirs: list[str], singles: list[str]) -> str:
     found = rows(eval_dirs, singles)
-    ms = sorted({int(m) for _, by_m in found for m in by_m})
+    ms = sorted({int(m) for _, by_m, _ in found for m in by_m})
     lines = ["| policy | " + " | ".join(f"F1 M={m}" for m in ms) + " | F3 M=6 | F7 M=6 |",
              "|---|" + "---|" * (len(ms) + 2)]
-    for name, by_m in found:
-        over_seeds = "seeds" in name
-        f1 = [cell(by_m[str(m)]["F1_arrival_rate"], over_seeds and m in (6, 10))
+    for name, by_m, several_seeds in found:
+        f1 = [cell(by_m[str(m)]["F1_arrival_rate"], several_seeds and m in (6, 10))
               if str(m) in by_m else "-" for m in ms]
         at6 = by_m.get("6")
         extra = [cell(at6[k], False) if at6 else "-"

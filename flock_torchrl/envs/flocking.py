@@ -252,19 +252,15 @@ class FlockingEnv(EnvBase):
         self.has_collided = self.has_collided | collisions.any
         self.step_count = self.step_count + 1
         selected = self._select_neighbours(uav_distance)
-        neighbours = dyn.first_neighbours(selected, task.k_neighbours)
-        connected = dyn.connectivity_satisfied(neighbours, task.d1, task.d2)
-        terms = dyn.reward_terms(prev_pos, pos, self.target_pos, collisions, connected, active,
-                                 task.rewards, task.arena_half_size)
+        terms = dyn.step_reward_terms(task, prev_pos, pos, self.target_pos, collisions, selected,
+                                      active)
         out = self._observe(uav_distance, surface, selected)
         out.set(("agents", "reward"), sum(terms.values()).unsqueeze(-1))
         return out
 
     # ------------------------------------------------------------------ observation
     def _select_neighbours(self, uav_distance: torch.Tensor) -> dyn.Neighbours:
-        """Nearest flying UAVs, enough slots for both N_i (K) and the observation (K_obs)."""
-        k = max(self.task.k_neighbours, self.task.k_observed_neighbours)
-        return dyn.nearest_flying(uav_distance, self.status == dyn.FLYING, k)
+        return dyn.select_neighbours(self.task, uav_distance, self.status == dyn.FLYING)
 
     def _observe(self, uav_distance: torch.Tensor | None = None,
                  surface: torch.Tensor | None = None,

@@ -133,12 +133,9 @@ class FlockingScenario(BaseScenario):
         self.status = dyn.update_status(self.status, pos, self.target_pos, t.target_radius,
                                         collisions, t.crash_on_collision)
         self.has_collided = self.has_collided | collisions.any
-        selected = dyn.nearest_flying(uav_distance, self.status == dyn.FLYING,
-                                      max(t.k_neighbours, t.k_observed_neighbours))
-        connected = dyn.connectivity_satisfied(dyn.first_neighbours(selected, t.k_neighbours),
-                                               t.d1, t.d2)
-        terms = dyn.reward_terms(self.prev_pos, pos, self.target_pos, collisions, connected,
-                                 self.active, t.rewards, t.arena_half_size)
+        selected = dyn.select_neighbours(t, uav_distance, self.status == dyn.FLYING)
+        terms = dyn.step_reward_terms(t, self.prev_pos, pos, self.target_pos, collisions,
+                                      selected, self.active)
         self.reward_now = sum(terms.values())
         self._observe()
 

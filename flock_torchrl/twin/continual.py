@@ -64,13 +64,10 @@ def flown_reward(task: TaskConfig, state: TensorDictBase, next_state: TensorDict
     surface = dyn.obstacle_surface_distance(pos, next_state["obstacle_pos"],
                                             next_state["obstacle_radius"])
     collisions = dyn.detect_collisions(uav_distance, surface, active, task.d1, task.d3)
-    flying_next = next_state["agents", "status"] == dyn.FLYING
-    k = max(task.k_neighbours, task.k_observed_neighbours)
-    neighbours = dyn.first_neighbours(dyn.nearest_flying(uav_distance, flying_next, k),
-                                      task.k_neighbours)
-    connected = dyn.connectivity_satisfied(neighbours, task.d1, task.d2)
-    terms = dyn.reward_terms(prev_pos, pos, next_state["target_pos"], collisions, connected,
-                             active, task.rewards, task.arena_half_size)
+    selected = dyn.select_neighbours(task, uav_distance,
+                                     next_state["agents", "status"] == dyn.FLYING)
+    terms = dyn.step_reward_terms(task, prev_pos, pos, next_state["target_pos"], collisions,
+                                  selected, active)
     return sum(terms.values()).unsqueeze(-1)
 
 
@@ -118,11 +115,14 @@ class ContinualLearner:
         served.load_state_dict(self.algorithm.policy.state_dict())
 
     def add(self, obs: TensorDictBase, action: torch.Tensor, state: TensorDictBase,
-            next_obs: TensorDictBase, next_state: TensorDictBase) -> int:
-        """One step's transitions (`obs` with its neighbour window, as the policy saw it);
-        returns how many UAV transitions it added."""
+            next_obs: TensorDictBase, next_state: TensorDictBase, used: torch.Tensor) -> int:
+        """One step's transitions of the UAVs in `used` `[B, N]` (`obs` with its neighbour
+        window, as the policy saw it); returns how many UAV transitions it added."""
         batch = obs.clone()
         batch.set(("agents", "action"), action)
+        # process_batch keeps the UAVs flying at the start of the step: the others are not
+        status = batch.get(("agents", "status"))
+        batch.set(("agents", "status"), torch.where(used, status, dyn.ARRIVED))
         nxt = next_obs.select("agents").clone()
         nxt.set(("agents", "reward"), flown_reward(self.reward_task, state, next_state))
         batch.set("next", nxt)

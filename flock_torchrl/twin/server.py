@@ -186,8 +186,7 @@ class TwinServer:
         self.policy = load_policy(cfg.policy, self.task) if cfg.mode == "central" else None
         self.learner = None
         if cfg.continual.checkpoint is not None:
-            require(self.policy is not None and isinstance(self.policy.module, torch.nn.Module)
-                    and cfg.policy not in POLICY_NAMES,
+            require(self.policy is not None and cfg.policy not in POLICY_NAMES,
                     f"twin.continual.checkpoint={cfg.continual.checkpoint!r} needs mode=central "
                     f"and a trained policy (twin.policy={cfg.policy!r}, mode={cfg.mode!r})")
             if learner is None:
@@ -502,10 +501,7 @@ class TwinServer:
         if self._flown is not None:
             obs, last_action, last_state, commanded = self._flown
             fresh = torch.tensor([[not u.stale for u in self.uavs]])
-            used = commanded & fresh
-            obs.set(("agents", "status"),  # others are no transition: not flying for the learner
-                    torch.where(used, obs.get(("agents", "status")), dyn.ARRIVED))
-            self.learner.add(obs, last_action, last_state, seen, state)
+            self.learner.add(obs, last_action, last_state, seen, state, commanded & fresh)
         commanded = torch.zeros(1, len(self.uavs), dtype=torch.bool)
         commanded[0, tick["commanded"]] = True
         self._flown = (seen.select("agents").clone(), action.clone(), state, commanded)
