@@ -88,7 +88,8 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
                                                "predict_with_model": True},
                                          conditions=[[0.0, 0.0], [0.1, 0.0]])],
                        latencies_s=[0.0, 0.1], losses=[0.0, 0.5], layouts=2, n_agents=3,
-                       calibration_layouts=1, calibration_seed=2, fleet={"max_steps": 60})
+                       calibration_layouts=1, calibration_seed=2, fleet={"max_steps": 60},
+                       workers=2)  # cells flown in two processes, reported in grid order
     report = run(cfg, tmp_path)
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["velocity_lag"] == report["velocity_lag"] == report["calibration"]["alpha"]
@@ -113,6 +114,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
 @pytest.mark.parametrize("values, named", [
     ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
+    ({"workers": 0}, "report.workers"),
     ({"fleet": {"wings": 2}}, "wings"),
     ({"variants": [{"name": "x", "conditions": [[0.1]]}]}, "conditions"),
     ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),

@@ -16,21 +16,22 @@ calibration_seed: 100
 calibration_horizon_steps: 1         # fit the lag to predict the next telemetry sample
 velocity_lag: 0.128                  # the lag the twin-trained policy was trained with (the fit of
                                      # these calibration flights when it was made); null: the fit
+workers: 2                           # processes flying the (variant, link setting) cells at once
 # conditions: [latency_s, loss] pairs a variant flies (null: the whole grid); a flight takes
-# 5-30 s of one core, so only bcddpg_task_trained flies the whole grid
+# 5-30 s of one core
 variants:
-  - {name: apf_spread, policy: apf_spread, conditions: [[0.0, 0.0], [0.1, 0.01]]}
+  - {name: apf_spread, policy: apf_spread}
   - name: apf_spread_twin
     policy: apf_spread
     twin: {velocity_lag: calibrated, predict_with_model: true}
-    conditions: [[0.0, 0.0], [0.1, 0.01]]
+  - name: bcddpg_uncalibrated        # the task-trained actor, the twin on the task's model
+    policy: results/train_r200/bcddpg_seed2_best.pt
   - name: bcddpg_task_trained
     policy: results/train_r200/bcddpg_seed2_best.pt
     twin: {velocity_lag: calibrated, predict_with_model: true}
   - name: bcddpg_twin_trained        # fine-tuned on the calibrated model (results/twin/README.md)
     policy: results/twin/bcddpg_twin_seed2_best.pt
     twin: {velocity_lag: calibrated, predict_with_model: true}
-    conditions: [[0.0, 0.0], [0.1, 0.01]]
   - name: bcddpg_continual           # the task-trained actor, updated as the fleet flies: the
     policy: results/train_r200/bcddpg_seed2_best.pt   # learner (critic) of the fine-tuning run
     twin:                            # goes on through the 4 missions of its link setting
@@ -38,4 +39,3 @@ variants:
       predict_with_model: true
       continual: {checkpoint: results/twin/bcddpg_twin_seed2_learner.pt, warmup: 300,
                   updates_per_step: 1, batch_size: 256, push_every_steps: 20}
-    conditions: [[0.1, 0.01]]

@@ -20,7 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -67,6 +69,7 @@ class ReportConfig:
     calibration_layouts: int = 4  # flights of the calibration, seeds calibration_seed, + 1, ...
     calibration_seed: int = 100
     calibration_horizon_steps: int = 1
+    workers: int = 1  # processes flying the (variant, link setting) cells at once
     scale: dict[str, Any] = field(default_factory=dict)  # TwinScale keys (fleet and twin)
     fleet: dict[str, Any] = field(default_factory=dict)  # FleetConfig keys of every flight
 
@@ -88,6 +91,8 @@ class ReportConfig:
         require(all(x <= 1 for x in self.losses), f"report.losses={self.losses!r} must be <= 1")
         require(isinstance(self.layouts, int) and self.layouts >= 1,
                 f"report.layouts={self.layouts!r} must be an int >= 1")
+        require(isinstance(self.workers, int) and self.workers >= 1,
+                f"report.workers={self.workers!r} must be an int >= 1")
         require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
                 f"report.velocity_lag={self.velocity_lag!r} must be in (0, 1] or null")
         for v in self.variants:  # every flight's fleet, twin and scale settings, before any
@@ -166,6 +171,19 @@ def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: floa
                                  if mean["task_model"] else None}}
 
 
+def _cells(cfg: ReportConfig) -> list[tuple[int, float, float]]:
+    """(variant index, latency, loss) of every fleet cell, in the report's order."""
+    grid = [(lat, loss) for lat in cfg.latencies_s for loss in cfg.losses]
+    return [(k, lat, loss) for k, v in enumerate(cfg.variants)
+            for lat, loss in (v.conditions or grid)]
+
+
+def _fly_cell(cfg: ReportConfig, lag: float, cell: tuple[int, float, float]) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    k, latency, loss = cell
+    return fleet_flights(cfg.variants[k], cfg, lag, latency, loss)
+
+
 def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
@@ -187,14 +205,28 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
               f", calibrated "
               f"{entry['digital_model'][CALIBRATED]['metrics']['F1_arrival_rate']['mean']:.3f}",
               flush=True)
-        grid = [(lat, loss) for lat in cfg.latencies_s for loss in cfg.losses]
-        for latency, loss in variant.conditions or grid:
-            flights = fleet_flights(variant, cfg, lag, latency, loss)
-            entry["fleet"].append(flights)
-            print(f"  fleet at {latency * 1e3:.0f} ms, {loss:.0%} loss: F1 "
-                  f"{flights['metrics']['F1_arrival_rate']['mean']:.3f}", flush=True)
-            report["seconds"] = time.monotonic() - start
-            _write(out, report)  # as it goes: a stopped sweep keeps what it measured
+    cells = _cells(cfg)
+    order = {cell: n for n, cell in enumerate(cells)}
+
+    def record(cell, flights):
+        entry = report["variants"][cfg.variants[cell[0]].name]
+        entry["fleet"].append(flights)
+        entry["fleet"].sort(key=lambda f: order[(cell[0], f["latency_s"], f["loss"])])
+        print(f"  {cfg.variants[cell[0]].name} on the fleet at {cell[1] * 1e3:.0f} ms, "
+              f"{cell[2]:.0%} loss: F1 {flights['metrics']['F1_arrival_rate']['mean']:.3f}",
+              flush=True)
+        report["seconds"] = time.monotonic() - start
+        _write(out, report)  # as it goes: a stopped sweep keeps what it measured
+
+    if cfg.workers == 1:
+        for cell in cells:
+            record(cell, _fly_cell(cfg, lag, cell))
+    else:
+        context = multiprocessing.get_context("spawn")  # no torch state forked mid-use
+        with ProcessPoolExecutor(cfg.workers, mp_context=context) as pool:
+            futures = {pool.submit(_fly_cell, cfg, lag, cell): cell for cell in cells}
+            for future in as_completed(futures):
+                record(futures[future], future.result())
     report["seconds"] = time.monotonic() - start
     _write(out, report)
     plot(report, out / "sim_to_real_F1.png")
