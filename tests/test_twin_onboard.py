@@ -213,3 +213,10 @@ def test_onboard_uavs_stop_deciding_in_an_outage_hold_and_resume(exported):
     clocks = sorted(r["clock"] for p in result["fleet_pilots"] for r in p.records)
     assert not [c for c in clocks if 0.5 + timeout < c < 1.5]  # no decision from stale relays
     assert [c for c in clocks if c > 1.6]  # they decide again after the outage
+    for pilot in result["fleet_pilots"]:
+        # the window went on advancing in the gap, by frames without the unheard neighbours
+        # (all slots absent: zero): the first decision after it sees the gap, as in training
+        assert pilot.uninformed_steps >= 5
+        first_after = next(r for r in pilot.records if r["clock"] > 1.5)
+        window = np.asarray(first_after["window"])
+        assert np.all(window[:-1] == 0) and np.any(window[-1] != 0), window

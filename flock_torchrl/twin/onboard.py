@@ -20,7 +20,9 @@ neighbours among all N UAVs, those not relayed within `neighbour_timeout_s` coun
 appends s_c to its window of the last `history_length` steps (zeros before the first), runs
 the actor and turns the action into a velocity with the task's motion rule. Without a relay
 datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
-autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point.
+autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point,
+and the window still advances by a frame without the unheard neighbours, so that after a gap
+it holds the last `history_length` steps, as in training.
 Relayed positions are moved by their velocity from their stamp to the UAV's present (back, when
 the twin's present ran ahead of a UAV whose clock lags), by at most `neighbour_timeout_s`.
 """
@@ -68,6 +70,7 @@ class OnboardPilot:
         self.uses_history = "neighbour_history" in actor.manifest["inputs"]
         self.history: deque[torch.Tensor] = deque(maxlen=actor.manifest["history_length"])
         self.decisions = 0
+        self.uninformed_steps = 0  # steps without a decision (no recent relay)
         self.decision_s: list[float] = []  # observation + actor + motion rule, per decision
         self.records: list[dict] = []  # per decision: clock, observation, window, action
 
@@ -147,8 +150,11 @@ class OnboardPilot:
 
     def decide(self, now: float, pos: np.ndarray, vel: np.ndarray,
                boot_s: float | None = None) -> np.ndarray | None:
-        """The velocity (task units/s, `[2]`) for this step, or None when not informed."""
+        """The velocity (task units/s, `[2]`) for this step, or None when not informed (the
+        window still advances, by a frame without the unheard neighbours, as in training)."""
         if not self.informed(now):
+            self.advance_window(self.observation(now, pos, vel, boot_s))
+            self.uninformed_steps += 1
             return None
         t0 = time.perf_counter()
         obs = self.observation(now, pos, vel, boot_s)
@@ -170,20 +176,24 @@ class OnboardPilot:
         self.decision_s.append(time.perf_counter() - t0)
         return velocity[0, 0].double().numpy()
 
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
-        """The actor's action `[1, 2]` on `obs`, with the neighbour window advanced by one."""
+    def advance_window(self, obs: torch.Tensor) -> torch.Tensor:
+        """Append the neighbour block of `obs` to the window; the window `[1, H, size]`."""
         sizes = self.actor.manifest["sizes"]
         s_c = obs[:, sizes["obs_target"]:sizes["obs_target"] + sizes["obs_neighbours"]]
         self.history.append(s_c)
         frames = list(self.history)
         pad = [torch.zeros_like(s_c)] * (self.history.maxlen - len(frames))
-        window = torch.stack(pad + frames, dim=1)
-        self.window = window
+        self.window = torch.stack(pad + frames, dim=1)
+        return self.window
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's action `[1, 2]` on `obs`, with the neighbour window advanced by one."""
+        window = self.advance_window(obs)
         return self.actor(obs, window) if self.uses_history else self.actor(obs)
 
     def summary(self) -> dict:
         ms = sorted(1e3 * s for s in self.decision_s)
-        return {"decisions": self.decisions,
+        return {"decisions": self.decisions, "uninformed_steps": self.uninformed_steps,
                 "decision_ms_median": ms[len(ms) // 2] if ms else None,
                 "decision_ms_max": ms[-1] if ms else None}
 
