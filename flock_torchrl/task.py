@@ -67,6 +67,9 @@ class TaskConfig:
     # fraction of the change to the commanded velocity a UAV makes in one step: 1 is the task's
     # instant response; < 1 is a first-order lag (the digital twin's calibrated model)
     velocity_lag: float = 1.0
+    # task steps between a command and its effect (0: the task's; > 0 models the round trip of
+    # a link and the vehicle's dead time, docs/task.md 3.3)
+    command_delay_steps: int = 0
     # status and safety distances
     crash_on_collision: bool = True  # False: colliding UAVs keep flying (training option)
     d1: float = 0.02  # UAV-UAV collision distance (centres)
@@ -114,6 +117,8 @@ class TaskConfig:
                      "formation_spacing", "obstacle_sensing_range"):
             _check(getattr(self, name) > 0, name, getattr(self, name), "must be > 0")
         _check(0 < self.velocity_lag <= 1, "velocity_lag", self.velocity_lag, "must be in (0, 1]")
+        _check(isinstance(self.command_delay_steps, int) and self.command_delay_steps >= 0,
+               "command_delay_steps", self.command_delay_steps, "must be an int >= 0")
         _check(self.v_min >= 0, "v_min", self.v_min, "must be >= 0")
         _check(self.v_min <= self.v_max, "v_min", self.v_min, f"must be <= v_max = {self.v_max}")
         _check(self.obstacle_radius_min <= self.obstacle_radius_max, "obstacle_radius_min",

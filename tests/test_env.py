@@ -71,6 +71,38 @@ def test_velocity_lag_approaches_the_commanded_velocity(make_scene):
     assert out["agents", "vel"][0, 0, 0].item() == pytest.approx(0.3, abs=1e-4)
 
 
+def test_command_delay_applies_each_command_that_many_steps_later(make_scene):
+    env, td = make_scene([[[0.0, 0.0]]], FAR_TARGET, command_delay_steps=2)
+    speeds = []
+    out = td
+    for action in ([1.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]):
+        out = step(env, out, action)
+        speeds.append(out["agents", "vel"][0, 0, 0].item())
+    # the start velocity for two steps, then full, zero, full speed, two steps after each command
+    assert speeds == pytest.approx([0.15, 0.15, 0.3, 0.0, 0.3])
+    assert out["agents", "pos"][0, 0, 0].item() == pytest.approx(0.05 * 0.9)
+
+
+def test_command_delay_and_lag_continue_exactly_from_a_checkpoint():
+    def run(env, td, actions):
+        for a in actions:
+            td["agents", "action"] = a
+            td = env.step(td)["next"]
+        return td
+
+    env = FlockingEnv(num_envs=3, seed=4, command_delay_steps=3, velocity_lag=0.4)
+    actions = torch.rand(12, 3, 6, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    td = run(env, env.reset(), actions[:6])
+    state = env.state_dict_for_checkpoint()
+    restored = FlockingEnv(num_envs=3, seed=99, command_delay_steps=3, velocity_lag=0.4)
+    restored.load_state_dict_from_checkpoint(state)
+    assert torch.equal(run(restored, td.clone(), actions[6:])["agents", "pos"],
+                       run(env, td.clone(), actions[6:])["agents", "pos"])
+    plain = FlockingEnv(num_envs=3, seed=4, velocity_lag=0.4)
+    assert not torch.equal(run(plain, plain.reset(), actions[:6])["agents", "pos"],
+                           td["agents", "pos"])
+
+
 def test_positions_are_clipped_into_the_area(make_scene):
     env, td = make_scene([[[0.995, 0.5]]], [-0.5, 0.5])
     td["agents", "action"] = torch.tensor([[[1.0, 0.0]]])
@@ -346,6 +378,8 @@ def test_runs_on_cuda():
     ({"target_radius": 0.0}, "target_radius"), ({"action_mode": "thrust"}, "action_mode"),
     ({"n_obstacles": 60}, "n_obstacles"), ({"d1": 0.05}, "d1"), ({"max_steps": 0}, "max_steps"),
     ({"velocity_lag": 0.0}, "velocity_lag"), ({"velocity_lag": 1.5}, "velocity_lag"),
+    ({"command_delay_steps": -1}, "command_delay_steps"),
+    ({"command_delay_steps": 1.5}, "command_delay_steps"),
 ])
 def test_bad_task_values_are_named_before_any_work(override, name):
     with pytest.raises(TaskConfigError, match=name):

@@ -129,6 +129,8 @@ class FlockingEnv(EnvBase):
         self.obstacle_pos = torch.zeros(b, m, 2, device=dev)
         self.obstacle_radius = torch.zeros(b, m, device=dev)
         self.step_count = torch.zeros(b, dtype=torch.long, device=dev)
+        # commanded velocities not yet in effect, oldest first (task.command_delay_steps)
+        self.pending_vel = torch.zeros(b, n, self.task.command_delay_steps, 2, device=dev)
 
     # ------------------------------------------------------------------ seeding and state
     def _set_seed(self, seed: int | None) -> None:
@@ -151,7 +153,7 @@ class FlockingEnv(EnvBase):
     def state_dict_for_checkpoint(self) -> dict:
         """Everything needed to continue these episodes exactly: state tensors and RNG state."""
         names = ("pos", "vel", "heading", "status", "has_collided", "target_pos", "obstacle_pos",
-                 "obstacle_radius", "step_count")
+                 "obstacle_radius", "step_count", "pending_vel")
         state = {name: getattr(self, name).clone() for name in names}
         state["generator"] = self._generator.get_state()
         pool = self._layout_pool
@@ -217,6 +219,10 @@ class FlockingEnv(EnvBase):
                   "status": dyn.FLYING, "has_collided": False, "target_pos": layouts.target_pos,
                   "obstacle_pos": layouts.obstacle_pos, "obstacle_radius": layouts.obstacle_radius,
                   "step_count": 0, **(motion or {})}
+        # until the first command takes effect the UAVs keep the velocity they start with
+        values["pending_vel"] = torch.as_tensor(values["vel"], dtype=self.vel.dtype,
+                                                device=self.device).unsqueeze(-2).expand(
+            -1, -1, self.task.command_delay_steps, -1)
         for name, value in values.items():
             current = getattr(self, name)
             # out of place: tensordicts returned earlier share these tensors
@@ -234,6 +240,9 @@ class FlockingEnv(EnvBase):
         else:
             vel, heading = dyn.force_mode_velocity(action, self.vel, self.heading, task.max_accel,
                                                    task.v_min, task.v_max, task.dt)
+        if task.command_delay_steps:
+            queued = torch.cat((self.pending_vel, vel.unsqueeze(-2)), dim=-2)
+            vel, self.pending_vel = queued[..., 0, :], queued[..., 1:, :]
         if task.velocity_lag < 1:
             vel = self.vel + task.velocity_lag * (vel - self.vel)
         prev_pos = self.pos

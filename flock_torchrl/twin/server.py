@@ -238,7 +238,10 @@ class TwinServer:
             tmp.replace(path)
 
     def _make_mirror(self) -> FlockingEnv:
-        mirror = FlockingEnv(num_envs=1, task=self.task.replace(velocity_lag=self.velocity_lag))
+        # the link's delays are the twin's to predict across (predict_with_model), not the
+        # mirror's to queue: it is reset to the estimated state every tick
+        mirror = FlockingEnv(num_envs=1, task=self.task.replace(velocity_lag=self.velocity_lag,
+                                                                command_delay_steps=0))
         # a mid-flight mirror state may hold arrived or collided UAVs, or none flying
         mirror._allow_done_after_reset = True
         return mirror
