@@ -98,6 +98,10 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     for entry in (plain, twin):
         assert entry["digital_model"]["task_model"]["velocity_lag"] == 1.0
         assert entry["digital_model"]["calibrated"]["velocity_lag"] == report["velocity_lag"]
+        delayed = entry["digital_model"]["calibrated_with_link_delay"]
+        # the round trip of 0 and 2 x 100 ms in task steps of 50 ms
+        assert [delayed[k]["command_delay_steps"] for k in ("0.0", "0.1")] == [0, 4]
+        assert delayed["0.0"]["metrics"] == entry["digital_model"]["calibrated"]["metrics"]
     assert [(f["latency_s"], f["loss"]) for f in plain["fleet"]] == [
         (0.0, 0.0), (0.0, 0.5), (0.1, 0.0), (0.1, 0.5)]  # the grid
     assert [(f["latency_s"], f["loss"]) for f in twin["fleet"]] == [(0.0, 0.0), (0.1, 0.0)]
@@ -109,6 +113,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     assert twin["fleet"][1]["prediction_error"]["ratio"] < 0.5
     assert (tmp_path / "sim_to_real_F1.png").stat().st_size > 10_000
     assert "| 100 ms | 0% |" in (tmp_path / "report.md").read_text()
+    assert "| delay (steps) |" in (tmp_path / "report.md").read_text()
 
 
 @pytest.mark.parametrize("values, named", [

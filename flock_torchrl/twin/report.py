@@ -40,6 +40,7 @@ from flock_torchrl.twin.lockstep import LockstepFlight, fly
 from flock_torchrl.twin.scale import require
 
 CALIBRATED = "calibrated"
+WITH_LINK_DELAY = "calibrated_with_link_delay"
 SHOWN = ("F1_arrival_rate", "F3_collision_rate", "F6_arrival_time", "F7_neighbour_distance")
 
 
@@ -123,17 +124,27 @@ def _resolve(value: Any, lag: float) -> Any:
     return lag if value == CALIBRATED else value
 
 
-def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float) -> dict[str, Any]:
-    """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` on the
-    layouts."""
+def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
+    """A link setting's round trip (both directions) in task steps, rounded."""
+    twin = LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
+                          scale=cfg.scale).configs()[1]
+    return round(2 * latency_s / twin.scale.to_seconds(twin.task().dt))
+
+
+def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
+                  delay_steps: int = 0) -> dict[str, Any]:
+    """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` and
+    `delay_steps` of command delay on the layouts."""
     flight = LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles)
-    task = flight.configs()[1].task().replace(velocity_lag=model_lag)
+    task = flight.configs()[1].task().replace(velocity_lag=model_lag,
+                                              command_delay_steps=delay_steps)
     layouts = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(cfg.layouts)])
     loaded = load_policy(variant.policy, task)
     env = with_neighbour_history(FlockingEnv(num_envs=cfg.layouts, task=task),
                                  loaded.history_length)
     traj = fly_episodes(env, loaded.module, layouts)
-    return {"velocity_lag": model_lag, "metrics": evaluate_metrics(traj, task),
+    return {"velocity_lag": model_lag, "command_delay_steps": delay_steps,
+            "metrics": evaluate_metrics(traj, task),
             "per_layout_F1": (traj["agents", "status"][:, -1] == 1).float().mean(-1).tolist()}
 
 
@@ -196,8 +207,13 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
               "threads": torch.get_num_threads(), "variants": {}}
     for variant in cfg.variants:
         entry = {"policy": variant.policy, "twin": variant.twin,
-                 "digital_model": {"task_model": digital_model(variant, cfg, 1.0),
-                                   CALIBRATED: digital_model(variant, cfg, lag)},
+                 "digital_model": {
+                     "task_model": digital_model(variant, cfg, 1.0),
+                     CALIBRATED: digital_model(variant, cfg, lag),
+                     # the calibrated model with each link setting's round trip as command delay
+                     WITH_LINK_DELAY: {str(latency): digital_model(
+                         variant, cfg, lag, link_delay_steps(cfg, latency))
+                         for latency in cfg.latencies_s}},
                  "fleet": []}
         report["variants"][variant.name] = entry
         print(f"{variant.name}: digital model F1 task model "
@@ -266,17 +282,23 @@ def markdown(report: dict[str, Any]) -> str:
                          + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(d['metrics'], m))}"
                                      for m in SHOWN))
         dm = entry["digital_model"][CALIBRATED]["metrics"]
-        lines += ["", "On the fleet (F1 gap: fleet minus calibrated digital model):", "",
-                  "| latency | loss | F1 | F3 | F6 | F7 | F1 gap | prediction error task / "
-                  "digital model |", "|---|---|---|---|---|---|---|---|"]
+        delayed = entry["digital_model"][WITH_LINK_DELAY]
+        lines += ["", "On the fleet (F1 gap: fleet minus the calibrated digital model, without "
+                      "and with the link's round trip as command delay):", "",
+                  "| latency | loss | F1 | F3 | F6 | F7 | F1 gap | delay (steps) | F1 gap, "
+                  "with delay | prediction error task / digital model |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for f in entry["fleet"]:
             m, p = f["metrics"], f["prediction_error"]
-            gap = _mean(m, "F1_arrival_rate") - _mean(dm, "F1_arrival_rate")
+            f1 = _mean(m, "F1_arrival_rate")
+            with_delay = delayed[str(f["latency_s"])]
             pred = (f"{p['task_model']:.5f} / {p['digital_model']:.5f}" if p["task_model"]
                     else "-")
             lines.append(f"| {f['latency_s'] * 1e3:.0f} ms | {f['loss']:.0%} | "
                          + " | ".join(_fmt(_mean(m, k)) for k in SHOWN)
-                         + f" | {gap:+.3f} | {pred} |")
+                         + f" | {f1 - _mean(dm, 'F1_arrival_rate'):+.3f} | "
+                         f"{with_delay['command_delay_steps']} | "
+                         f"{f1 - _mean(with_delay['metrics'], 'F1_arrival_rate'):+.3f} | {pred} |")
     return "\n".join(lines) + "\n"
 
 
