@@ -283,6 +283,10 @@ def markdown(report: dict[str, Any]) -> str:
                                      for m in SHOWN))
         dm = entry["digital_model"][CALIBRATED]["metrics"]
         delayed = entry["digital_model"][WITH_LINK_DELAY]
+        lines.append("- digital model, calibrated, with the link's round trip as command delay: "
+                     + ", ".join(f"{float(lat) * 1e3:.0f} ms ({d['command_delay_steps']} steps) "
+                                 f"F1 {_fmt(_mean(d['metrics'], 'F1_arrival_rate'))}"
+                                 for lat, d in delayed.items()))
         lines += ["", "On the fleet (F1 gap: fleet minus the calibrated digital model, without "
                       "and with the link's round trip as command delay):", "",
                   "| latency | loss | F1 | F3 | F6 | F7 | F1 gap | delay (steps) | F1 gap, "
