@@ -189,3 +189,69 @@ def test_continual_update_needs_a_trained_policy():
         fly(LockstepFlight(**SHORT, twin={"continual": {"checkpoint": "/tmp"}}))
     with pytest.raises(TwinConfigError, match="continual.warmup"):
         fly(LockstepFlight(**SHORT, twin={"continual": {"warmup": -1}}))
+
+
+def _events(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_a_px4_fleet_follows_set_points_only_in_offboard_and_the_twin_engages_it(tmp_path):
+    """PX4's offboard rules (fleet.autopilot px4): without the twin's arm and OFFBOARD
+    requests the UAVs hold at the start; with them each UAV is switched once and flies."""
+    plain = fly(LockstepFlight(**SHORT, fleet={"autopilot": "px4"}))
+    start = plain["trajectory"]["agents", "pos"][0, 0]
+    assert (plain["trajectory"]["agents", "pos"][0, -1] - start).norm(dim=-1).max() < 0.01
+    assert all(u["commands"] > 30 for u in plain["twin"]["uavs"])  # streamed, not followed
+    assert "mode" not in plain["fleet"]["events"]
+
+    engaged = fly(LockstepFlight(**SHORT, fleet={"autopilot": "px4",
+                                                 "out_dir": str(tmp_path / "fleet")},
+                                 twin={"engage_offboard": True}))
+    traj = engaged["trajectory"]
+    assert ((traj["agents", "pos"][0, -1] - traj["agents", "pos"][0, 0]).norm(dim=-1) > 0.3).all()
+    assert engaged["twin"]["events"]["offboard_engaged"] == 3
+    commands = [e for e in _events(tmp_path / "fleet" / "events.jsonl") if e["kind"] == "command"]
+    assert sorted(e["command"] for e in commands) == [176, 176, 176, 400, 400, 400]
+    assert all(e["result"] == 0 for e in commands)  # MAV_RESULT_ACCEPTED
+    assert engaged["twin"]["events"]["command_ack"] == 6
+
+
+def test_a_px4_fleet_leaves_offboard_in_an_outage_and_the_twin_engages_it_again():
+    outage = LinkConfig(outages=[[0.6, 1.2]])
+    result = fly(LockstepFlight(**{**SHORT, "max_steps": 60}, uplink=outage, downlink=outage,
+                                fleet={"autopilot": "px4"}, twin={"engage_offboard": True}))
+    fleet, twin = result["fleet"]["events"], result["twin"]["events"]
+    assert fleet["offboard_lost"] == 3  # every UAV fell back to HOLD when set-points stopped
+    assert twin["offboard_lost"] >= 1 and twin["stale"] == 3 and twin["recovered"] == 3
+    # each UAV still flying after the outage was switched to OFFBOARD again
+    still_flying = 3 - fleet.get("status", 0)
+    assert twin["offboard_engaged"] == 3 + still_flying
+    assert all(not any(t["stale"][i] for i in t["commanded"])
+               for t in result["twin_server"].ticks)
+
+
+def test_a_px4_uav_refuses_offboard_without_a_set_point_stream(tmp_path):
+    from flock_torchrl.twin.fleet import Fleet, FleetConfig
+    from flock_torchrl.twin.protocol import Encoder
+
+    fleet = Fleet(FleetConfig(n_agents=1, base_port=0, autopilot="px4",
+                              out_dir=str(tmp_path)))
+    try:
+        uav, twin = fleet.uavs[0], Encoder(255, 191)
+        fleet.datagram(uav, twin.set_mode_offboard(uav.system_id))  # no set-point yet
+        fleet.datagram(uav, twin.velocity_setpoint(10, uav.system_id, np.zeros(3)))
+        fleet.datagram(uav, twin.set_mode_offboard(uav.system_id))
+        fleet.datagram(uav, twin.command_long(uav.system_id, 400, 0))  # disarm in flight
+        fleet.datagram(uav, twin.command_long(uav.system_id, 21))  # LAND: not supported
+    finally:
+        fleet.close()
+    results = [e["result"] for e in _events(tmp_path / "events.jsonl") if e["kind"] == "command"]
+    assert results == [1, 0, 2, 3]  # TEMPORARILY_REJECTED, ACCEPTED, DENIED, UNSUPPORTED
+    assert uav.offboard
+
+
+def test_bad_autopilot_settings_are_named():
+    with pytest.raises(TwinConfigError, match="fleet.autopilot='ardupilot'"):
+        fly(LockstepFlight(**SHORT, fleet={"autopilot": "ardupilot"}))
+    with pytest.raises(TwinConfigError, match="twin.engage_offboard"):
+        fly(LockstepFlight(**SHORT, twin={"engage_offboard": "yes"}))

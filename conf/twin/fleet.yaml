@@ -24,6 +24,8 @@ onboard_policy: null     # a flock-export folder: onboard mode, each UAV runs th
 onboard_runtime: onnx    # onnx | torchscript
 neighbour_timeout_s: 0.3 # onboard: no relayed state of the others for this long, no decision (the failsafe holds)
 altitude_gain: 1.0       # onboard: vertical velocity (m/s) per metre of altitude error
+autopilot: follow        # follow: any fresh set-point at once; px4: PX4's offboard rules (HOLD until a
+                         # DO_SET_MODE to OFFBOARD while set-points stream; HOLD again when they stop)
 scale:                   # task units <-> metres and seconds (flock_torchrl/twin/scale.py)
   metres_per_unit: 5.0   # one task unit in metres: the area is 10 m x 10 m, v_max 1.5 m/s
   seconds_per_unit: 1.0  # one task second in seconds

@@ -28,6 +28,8 @@ calibration_horizon_steps: 1 # ... minimising the prediction error this many tas
 predict_with_model: false # mirror each UAV where the digital model puts it when the next set-point
                          # arrives (half the TIMESYNC round trip on), under the set-points in flight;
                          # false: the Kalman filter's constant-velocity estimate at the present
+engage_offboard: false   # central mode: arm each PX4 UAV set-points stream to and switch it to OFFBOARD
+engage_retry_s: 0.5      # ... again after this long while its HEARTBEAT says another mode
 continual:               # continual update of a trained policy on flown transitions (twin/continual.py)
   checkpoint: null       # the policy's training run or checkpoint (critic, optimizers); null: off
   updates_per_step: 1    # optimizer updates per control step

@@ -28,6 +28,12 @@ With `onboard_policy` (a `flock-export` folder) the fleet runs in onboard mode (
 each UAV decides its own velocity every task step with the exported actor, from its own state
 and the other UAVs' states the twin relays (`flock-twin mode=onboard`), and set-points from the
 twin are rejected (`rejected_setpoint`).
+
+With `autopilot: px4` each UAV keeps PX4's offboard rules (protocol.py): it starts armed in
+HOLD at its start position, follows set-points only after a DO_SET_MODE to OFFBOARD that came
+while they streamed in (`mode` events), and on losing them for `command_timeout_s` falls back
+to HOLD (`offboard_lost`) until the next switch. `autopilot: follow` (the default) follows any
+fresh set-point at once.
 """
 
 from __future__ import annotations
@@ -52,12 +58,16 @@ from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.config import config_from_cli, run_until_stopped
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.onboard import OnboardPilot, load_onboard_actor
-from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, UAV_COMPONENT,
-                                         Encoder, decode_datagram, setpoint_problem)
+from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, PX4_HOLD, PX4_MAIN_MODE_AUTO,
+                                         PX4_MAIN_MODE_OFFBOARD, PX4_OFFBOARD,
+                                         PX4_SUB_MODE_AUTO_LOITER, TWIN_COMPONENT,
+                                         UAV_COMPONENT, Encoder, decode_datagram, mavlink,
+                                         setpoint_problem)
 from flock_torchrl.twin.scale import TwinScale, enu_to_ned, finite_positive, require
 from flock_torchrl.twin.vehicle import Multicopter, VehicleConfig
 
 MAX_DATAGRAM = 65535
+AUTOPILOTS = ("follow", "px4")
 CLOCK_RESET_MS = 1000  # a set-point this much older than the newest: the twin restarted
 
 
@@ -94,6 +104,7 @@ class FleetConfig:
     onboard_runtime: str = "onnx"  # onnx | torchscript
     neighbour_timeout_s: float = 0.3  # onboard: no relayed state for this long, no decision
     altitude_gain: float = 1.0  # onboard: vertical velocity (m/s) per metre of altitude error
+    autopilot: str = "follow"  # follow: any fresh set-point; px4: PX4's offboard rules
     scale: TwinScale = field(default_factory=TwinScale)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
 
@@ -137,6 +148,10 @@ class FleetConfig:
                 f"fleet.onboard_runtime={self.onboard_runtime!r} must be onnx or torchscript")
         for name in ("neighbour_timeout_s", "altitude_gain"):
             finite_positive(f"fleet.{name}", getattr(self, name))
+        require(self.autopilot in AUTOPILOTS,
+                f"fleet.autopilot={self.autopilot!r} must be one of {AUTOPILOTS}")
+        require(self.autopilot == "follow" or self.onboard_policy is None,
+                f"fleet.autopilot={self.autopilot!r}: onboard mode flies with autopilot follow")
 
     def task(self) -> TaskConfig:
         return TaskConfig().replace(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
@@ -161,6 +176,8 @@ class FleetUAV:
         self.holding = False
         self.hold_position: np.ndarray | None = None
         self.status = dyn.FLYING
+        self.offboard = True  # follows set-points (autopilot px4: only in OFFBOARD mode)
+        self.failsafe = False  # holding because the set-points stopped
 
 
 class Fleet:
@@ -191,6 +208,7 @@ class Fleet:
                                   self.scale.task_vel_to_enu(start_vel))
             uav = FleetUAV(i, cfg.system_id_base + i, vehicle, sock, twin_addr,
                            self.scale.task_vel_to_ned(start_vel))
+            uav.offboard = cfg.autopilot == "follow"
             self.uavs.append(uav)
             self.selector.register(sock, selectors.EVENT_READ, uav)
         self.start_heading = heading
@@ -261,6 +279,46 @@ class Fleet:
                 uav.setpoint_time = self.clock
         elif kind == "TIMESYNC" and message.tc1 == 0:
             self._send(uav, uav.encoder.timesync(int(self.boot_time() * 1e9), message.ts1))
+        elif kind == "COMMAND_LONG" and message.target_system == uav.system_id:
+            result = self._command(uav, message)
+            self.events.log("command", uav=uav.index, command=message.command, result=result)
+            self._send(uav, uav.encoder.command_ack(message.command, result,
+                                                    message.get_srcSystem()))
+
+    def _command(self, uav: FleetUAV, message) -> int:
+        """The MAV_RESULT of a COMMAND_LONG: arming (in flight: already armed; disarming
+        refused) and mode switches to OFFBOARD (only while set-points stream in) or HOLD."""
+        if message.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            return mavlink.MAV_RESULT_ACCEPTED if message.param1 == 1 else mavlink.MAV_RESULT_DENIED
+        if message.command != mavlink.MAV_CMD_DO_SET_MODE:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        main_mode, sub_mode = int(message.param2), int(message.param3)
+        if not int(message.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if main_mode == PX4_MAIN_MODE_OFFBOARD:
+            streaming = (uav.setpoint_stamp >= 0
+                         and self.clock - uav.setpoint_time <= self.cfg.command_timeout_s)
+            if not streaming or uav.status != dyn.FLYING:
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            self._set_offboard(uav, True)
+            return mavlink.MAV_RESULT_ACCEPTED
+        if main_mode == PX4_MAIN_MODE_AUTO and sub_mode == PX4_SUB_MODE_AUTO_LOITER:
+            self._set_offboard(uav, False)
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def _set_offboard(self, uav: FleetUAV, offboard: bool) -> None:
+        if self.cfg.autopilot == "px4" and offboard != uav.offboard:
+            uav.offboard = offboard
+            self.events.log("mode", uav=uav.index, mode="offboard" if offboard else "hold",
+                            clock=round(self.clock, 3))
+            self._send(uav, self._heartbeat(uav))
+
+    def _heartbeat(self, uav: FleetUAV, holding: bool | None = None) -> bytes:
+        if self.cfg.autopilot == "px4":
+            return uav.encoder.px4_heartbeat(uav.status, PX4_OFFBOARD if uav.offboard
+                                             else PX4_HOLD)
+        return uav.encoder.uav_heartbeat(uav.status, uav.holding if holding is None else holding)
 
     def _relayed(self, uav: FleetUAV, message) -> None:
         """A state of another UAV relayed by the twin (onboard mode)."""
@@ -329,17 +387,23 @@ class Fleet:
     def _velocity_command(self, uav: FleetUAV) -> np.ndarray:
         """The ENU velocity set-point of the UAV's inner loop for this physics step."""
         fresh = self.clock - uav.setpoint_time <= self.cfg.command_timeout_s
-        should_hold = uav.status != dyn.FLYING or not fresh
+        if not fresh and uav.offboard and self.cfg.autopilot == "px4":
+            self.events.log("offboard_lost", uav=uav.index, clock=round(self.clock, 3))
+            self._set_offboard(uav, False)  # PX4 leaves OFFBOARD on set-point loss
+        should_hold = uav.status != dyn.FLYING or not fresh or not uav.offboard
         if should_hold and not uav.holding:
             uav.holding, uav.hold_position = True, uav.vehicle.position.copy()
-            if uav.status == dyn.FLYING:
+            if uav.status == dyn.FLYING and not fresh:
+                uav.failsafe = True
                 self.events.log("failsafe_hold", uav=uav.index, clock=round(self.clock, 3),
                                 boot_s=round(self.boot_time(), 3),
                                 since_setpoint_s=round(self.clock - uav.setpoint_time, 3))
         elif not should_hold and uav.holding:
             uav.holding = False
-            self.events.log("failsafe_recovered", uav=uav.index, clock=round(self.clock, 3),
-                            boot_s=round(self.boot_time(), 3))
+            if uav.failsafe:
+                uav.failsafe = False
+                self.events.log("failsafe_recovered", uav=uav.index, clock=round(self.clock, 3),
+                                boot_s=round(self.boot_time(), 3))
         if uav.holding:
             return uav.vehicle.hold_velocity(uav.hold_position)
         n, e, d = uav.setpoint_ned
@@ -374,7 +438,7 @@ class Fleet:
                 self.events.log("status", uav=uav.index, status=value, step=len(self.records),
                                 with_uav=bool(collisions.with_uav[0, uav.index]),
                                 with_obstacle=bool(collisions.with_obstacle[0, uav.index]))
-                self._send(uav, uav.encoder.uav_heartbeat(uav.status, True))
+                self._send(uav, self._heartbeat(uav, holding=True))
         self._record(state)
 
     def _record(self, state: dict[str, np.ndarray]) -> None:
@@ -427,7 +491,7 @@ class Fleet:
         """The HEARTBEATs and telemetry due at this physics tick."""
         if self.tick % self.ticks_per_heartbeat == 0:
             for uav in self.uavs:
-                self._send(uav, uav.encoder.uav_heartbeat(uav.status, uav.holding))
+                self._send(uav, self._heartbeat(uav))
         if self.tick % self.ticks_per_telemetry == 0:
             self._send_telemetry()
 

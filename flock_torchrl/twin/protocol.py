@@ -15,6 +15,14 @@ Twin -> fleet, per UAV:
 - HEARTBEAT, 1 Hz: type GCS, autopilot INVALID.
 - TIMESYNC requests, 1 Hz: `tc1` = 0, `ts1` = the twin's clock (ns).
 
+With `fleet.autopilot: px4` a UAV behaves as PX4 does in offboard control: HEARTBEAT from
+autopilot PX4 with PX4's `custom_mode` (HOLD = AUTO.LOITER, or OFFBOARD) and the armed flag; it
+follows set-points only in OFFBOARD, accepts COMMAND_LONG DO_SET_MODE to OFFBOARD only while
+set-points stream in, leaves OFFBOARD for HOLD when they stop, and answers every COMMAND_LONG
+with COMMAND_ACK. The twin (`twin.engage_offboard`) then sends COMMAND_LONG
+COMPONENT_ARM_DISARM (arm) and DO_SET_MODE (OFFBOARD) to each UAV it streams set-points to and
+that is not in OFFBOARD, again every `engage_retry_s` until its HEARTBEAT says OFFBOARD.
+
 UDP carries one or more whole messages per datagram; `decode_datagram` parses one datagram on
 its own, so a truncated or corrupted datagram cannot spoil the next.
 """
@@ -35,6 +43,17 @@ IGNORE_YAW_RATE = 0b1000_0000_0000
 VELOCITY_ONLY = IGNORE_POSITION | IGNORE_ACCELERATION | IGNORE_YAW | IGNORE_YAW_RATE  # 3527
 
 MODE_SETPOINT, MODE_HOLD = 0, 1  # HEARTBEAT custom_mode of a fleet UAV
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """PX4's HEARTBEAT `custom_mode` (px4_custom_mode.h: main mode in bits 16-23, sub mode in
+    bits 24-31)."""
+    return (main_mode << 16) | (sub_mode << 24)
+
+
+PX4_MAIN_MODE_AUTO, PX4_MAIN_MODE_OFFBOARD, PX4_SUB_MODE_AUTO_LOITER = 4, 6, 3
+PX4_OFFBOARD = px4_custom_mode(PX4_MAIN_MODE_OFFBOARD)
+PX4_HOLD = px4_custom_mode(PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER)
 
 STATUS_TO_MAV_STATE = {dyn.FLYING: mavlink.MAV_STATE_ACTIVE,
                        dyn.ARRIVED: mavlink.MAV_STATE_STANDBY,
@@ -61,6 +80,30 @@ class Encoder:
         return self.pack(mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode,
             MODE_HOLD if holding else MODE_SETPOINT, STATUS_TO_MAV_STATE[int(status)], 3))
+
+    def px4_heartbeat(self, status: int, custom_mode: int, armed: bool = True) -> bytes:
+        base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+            mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        return self.pack(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base_mode, custom_mode,
+            STATUS_TO_MAV_STATE[int(status)], 3))
+
+    def command_long(self, target_system: int, command: int, *params: float) -> bytes:
+        values = [float(p) for p in params] + [0.0] * (7 - len(params))
+        return self.pack(mavlink.MAVLink_command_long_message(
+            target_system, UAV_COMPONENT, command, 0, *values))
+
+    def arm(self, target_system: int) -> bytes:
+        return self.command_long(target_system, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def set_mode_offboard(self, target_system: int) -> bytes:
+        return self.command_long(target_system, mavlink.MAV_CMD_DO_SET_MODE,
+                                 mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                 PX4_MAIN_MODE_OFFBOARD)
+
+    def command_ack(self, command: int, result: int, target_system: int) -> bytes:
+        return self.pack(mavlink.MAVLink_command_ack_message(command, result, 0, 0,
+                                                             target_system, 0))
 
     def twin_heartbeat(self) -> bytes:
         return self.pack(mavlink.MAVLink_heartbeat_message(

@@ -16,6 +16,11 @@ velocity. Events (`stale`, `recovered`, `desync`, `resynced`, `malformed_packet`
 `out_of_order_sample`, `foreign_system`, `fleet_clock_reset`, `status`) go to `events.jsonl`.
 After each step the mirror is stepped with the same actions: its prediction of the next state
 against the next estimate is the digital model's one-step error (`model_error`).
+
+With `engage_offboard` (for PX4 vehicles, protocol.py) the twin arms each UAV it streams
+set-points to and switches it to OFFBOARD, again every `engage_retry_s` while its HEARTBEAT
+says another mode (`engage_request`, `offboard_engaged`, `offboard_lost`, `command_ack`
+events).
 """
 
 from __future__ import annotations
@@ -46,8 +51,8 @@ from flock_torchrl.twin.config import config_from_cli, run_until_stopped
 from flock_torchrl.twin.continual import ContinualConfig, ContinualLearner
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
 from flock_torchrl.twin.events import EventLog
-from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, TWIN_COMPONENT, Encoder,
-                                         decode_datagram)
+from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, PX4_OFFBOARD, TWIN_COMPONENT,
+                                         Encoder, decode_datagram, mavlink)
 from flock_torchrl.twin.scale import TwinScale, finite_positive, require
 
 MODES = ("central", "monitor", "onboard")
@@ -87,6 +92,8 @@ class TwinConfig:
     calibration_horizon_steps: int = 1  # the fit minimises the prediction error this far ahead
     predict_with_model: bool = False  # mirror each UAV where the digital model puts it when the
     # next set-point reaches it (under the set-points in flight); False: the filter's estimate now
+    engage_offboard: bool = False  # central mode: arm PX4 UAVs and switch them to OFFBOARD
+    engage_retry_s: float = 0.5  # ... again after this long while a UAV is in another mode
     continual: ContinualConfig = field(default_factory=ContinualConfig)  # online fine-tuning
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     scale: TwinScale = field(default_factory=TwinScale)
@@ -125,6 +132,9 @@ class TwinConfig:
                 and self.calibration_horizon_steps >= 1,
                 f"twin.calibration_horizon_steps={self.calibration_horizon_steps!r} must be an "
                 f"int >= 1")
+        require(isinstance(self.engage_offboard, bool),
+                f"twin.engage_offboard={self.engage_offboard!r} must be true or false")
+        finite_positive("twin.engage_retry_s", self.engage_retry_s)
         require(isinstance(self.predict_with_model, bool),
                 f"twin.predict_with_model={self.predict_with_model!r} must be true or false")
         require(isinstance(self.desync_samples, int) and self.desync_samples >= 1,
@@ -158,6 +168,9 @@ class TwinUAV:
         self.desync = False
         self.samples = 0
         self.commands = 0
+        self.px4 = False  # its HEARTBEAT comes from a PX4 autopilot
+        self.offboard: bool | None = None  # in PX4's OFFBOARD mode, as last heard
+        self.next_engage = 0.0  # twin clock of the next arm / OFFBOARD request
         self.relays = 0  # onboard mode: datagrams of the others' states sent to it
         self.relay_stamp_ms = -1  # the newest stamp of those
         self.max_command_age_s = 0.0
@@ -290,6 +303,16 @@ class TwinServer:
             if status is not None and status != uav.status:
                 uav.status = status
                 self.events.log("status", uav=uav.index, status=status)
+            if message.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+                uav.px4 = True
+                offboard = message.custom_mode == PX4_OFFBOARD
+                if offboard != uav.offboard and (offboard or uav.offboard):
+                    self.events.log("offboard_engaged" if offboard else "offboard_lost",
+                                    uav=uav.index, clock=round(received, 3))
+                uav.offboard = offboard
+        elif kind == "COMMAND_ACK":
+            self.events.log("command_ack", uav=uav.index, command=message.command,
+                            result=message.result)
         elif kind == "TIMESYNC" and message.tc1 != 0:
             rtt = received - message.ts1 * 1e-9
             if 0 <= rtt < 5.0:
@@ -580,6 +603,8 @@ class TwinServer:
         if now >= self.next_tick:
             self.next_tick = max(self.next_tick + self.step_s, now)
             self.control_step()
+            if cfg.engage_offboard and cfg.mode == "central":
+                self._engage_offboard(now)
             if len(self.ticks) % SUMMARY_EVERY_TICKS == 0:
                 self._write_summary()
             if len(self.ticks) == cfg.calibrate_after_steps:
@@ -589,6 +614,17 @@ class TwinServer:
             if now - self.done_since >= cfg.done_linger_s:
                 return False
         return True
+
+    def _engage_offboard(self, now: float) -> None:
+        """Arm and switch to OFFBOARD each flying PX4 UAV that set-points stream to and that
+        is in another mode (PX4 takes the switch only while set-points arrive)."""
+        for uav in self.uavs:
+            if (uav.px4 and not uav.offboard and uav.status == dyn.FLYING and uav.commands
+                    and not uav.stale and now >= uav.next_engage):
+                uav.next_engage = now + self.cfg.engage_retry_s
+                self._send(uav, self.encoder.arm(uav.system_id))
+                self._send(uav, self.encoder.set_mode_offboard(uav.system_id))
+                self.events.log("engage_request", uav=uav.index, clock=round(now, 3))
 
     def run(self) -> dict[str, Any]:
         self.begin()
