@@ -220,3 +220,29 @@ def test_onboard_uavs_stop_deciding_in_an_outage_hold_and_resume(exported):
         first_after = next(r for r in pilot.records if r["clock"] > 1.5)
         window = np.asarray(first_after["window"])
         assert np.all(window[:-1] == 0) and np.any(window[-1] != 0), window
+
+
+def test_onboard_uavs_fly_through_a_loss_burst_damaged_and_reordered_datagrams(exported):
+    """Onboard mode (lockstep) with a 30 % loss window, corrupted, truncated and reordered
+    datagrams on every link: nothing crashes, both sides log the damaged datagrams, the fleet
+    drops the relays that arrive out of order, and the UAVs go on deciding from relays."""
+    from flock_torchrl.twin.links import LinkConfig
+    from flock_torchrl.twin.lockstep import LockstepFlight, fly
+
+    bad = LinkConfig(loss_windows=[[0.5, 2.5, 0.3]], corrupt=0.05, truncate=0.05, reorder=0.1,
+                     reorder_delay_s=0.25, jitter_s=0.02)
+    result = fly(LockstepFlight(n_agents=6, n_obstacles=0, max_steps=50, layout_seed=5,
+                                uplink=bad, downlink=bad, link_seed=1,
+                                scale={"seconds_per_unit": 2.0}, twin={"mode": "onboard"},
+                                fleet={"onboard_policy": str(exported),
+                                       "onboard_runtime": "torchscript"}))
+    fleet, twin = result["fleet"], result["twin"]
+    assert fleet["events"].get("malformed_packet", 0) >= 1
+    assert twin["events"].get("malformed_packet", 0) >= 1
+    assert fleet["events"].get("rejected_relay", 0) >= 1  # older than the newest taken
+    assert all(u["commands"] == 0 for u in twin["uavs"])
+    flying = result["trajectory"]["agents", "status"][0, 1:] == dyn.FLYING
+    assert sum(p.decisions > 30 for p in result["fleet_pilots"]) >= 3
+    for i, pilot in enumerate(result["fleet_pilots"]):
+        # one window frame every step it flew, decided or not
+        assert pilot.decisions + pilot.uninformed_steps == int(flying[:, i].sum())
