@@ -255,3 +255,43 @@ def test_bad_autopilot_settings_are_named():
         fly(LockstepFlight(**SHORT, fleet={"autopilot": "ardupilot"}))
     with pytest.raises(TwinConfigError, match="twin.engage_offboard"):
         fly(LockstepFlight(**SHORT, twin={"engage_offboard": "yes"}))
+
+
+def test_continual_update_can_run_beside_the_control_loop(tmp_path):
+    """twin.continual.background: the updates run in a thread with the same budget; the loop
+    only hands out credits and loads the actor weights the thread copied out."""
+    from hydra import compose, initialize_config_dir
+
+    from flock_torchrl import CONF_DIR
+    from flock_torchrl.config import train_config_from_hydra
+    from flock_torchrl.train import run as train
+
+    overrides = ["env.n_agents=3", "env.num_envs=8", "experiment.total_frames=256",
+                 "experiment.frames_per_batch=128", "experiment.warmup_frames=128",
+                 "experiment.updates_per_batch=1", "experiment.batch_size=32",
+                 "experiment.buffer_size=2000", "experiment.eval_every_frames=256",
+                 "experiment.eval_episodes=2", "experiment.checkpoint_every_frames=256",
+                 "experiment.final_eval=false", "experiment.max_wall_minutes=null"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        train(train_config_from_hydra(compose("config", overrides=overrides)), tmp_path / "run")
+    before = torch.load(tmp_path / "run" / "policy.pt", weights_only=False)["actor"]
+    result = fly(LockstepFlight(**{**SHORT, "max_steps": 80}, policy=str(tmp_path / "run"),
+                                twin={"continual": {"checkpoint": str(tmp_path / "run"),
+                                                    "warmup": 30, "batch_size": 32,
+                                                    "push_every_steps": 2,
+                                                    "background": True}}))
+    learner = result["twin_server"].learner
+    try:
+        assert learner.drain()
+        credited = learner.updates
+        summary = result["twin"]["continual"]
+        assert summary["background"] and summary["updates"] >= 1
+        # no more updates than the budget: one per control step after the warm-up
+        assert credited <= learner.steps
+        assert summary["pushes"] >= 1
+        assert result["twin"]["events"]["policy_updated"] == summary["pushes"]
+        served = result["twin_server"].policy.module.state_dict()
+        assert any(not torch.equal(served[k], before[k]) for k in served)
+    finally:
+        learner.close()
+    assert learner._thread is None

@@ -37,6 +37,7 @@ continual:               # continual update of a trained policy on flown transit
   buffer_size: 100000    # agent transitions kept
   warmup: 300            # agent transitions before the first update
   push_every_steps: 20   # control steps between copies of the updated actor into the policy in service
+  background: false      # the updates in a thread beside the control loop (same budget), not inside it
 estimator:               # constant-velocity Kalman filter (flock_torchrl/twin/estimator.py)
   accel_std: 2.0         # task units/s^2 of white-noise acceleration
   position_std: 0.002    # task units, std of a reported position

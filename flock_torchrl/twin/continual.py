@@ -8,11 +8,18 @@ replay buffer; the algorithm of the policy's training run (critic, target networ
 optimizers restored from its checkpoint, the actor from the policy in service) takes
 `updates_per_step` updates per control step once `warmup` transitions are in, and every
 `push_every_steps` steps the updated actor's weights are copied into the policy in service.
+
+With `background: true` the updates run in a thread beside the control loop, with the same
+budget (`updates_per_step` credits per control step, a backlog of at most
+`push_every_steps` steps' worth): the loop only adds transitions, hands out credits and, every
+`push_every_steps` steps, loads the newest actor weights the thread has copied out. Nothing of
+the learner runs inside the loop's step then, so a slow update cannot hold up the set-points.
 """
 
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +51,7 @@ class ContinualConfig:
     buffer_size: int = 100000
     warmup: int = 300  # agent transitions before the first update
     push_every_steps: int = 20  # control steps between weight pushes to the policy in service
+    background: bool = False  # updates in a thread beside the control loop, not inside it
 
     def __post_init__(self) -> None:
         for name in ("updates_per_step", "batch_size", "buffer_size", "push_every_steps"):
@@ -52,6 +60,8 @@ class ContinualConfig:
                     f"twin.continual.{name}={value!r} must be an int >= 1")
         require(isinstance(self.warmup, int) and self.warmup >= 0,
                 f"twin.continual.warmup={self.warmup!r} must be an int >= 0")
+        require(isinstance(self.background, bool),
+                f"twin.continual.background={self.background!r} must be true or false")
 
 
 def flown_reward(task: TaskConfig, state: TensorDictBase, next_state: TensorDictBase
@@ -108,9 +118,19 @@ class ContinualLearner:
         self.steps = self.updates = self.pushes = 0
         self.update_seconds = 0.0
         self.last_losses: dict[str, float] = {}
+        # background mode: credits for updates, the actor weights copied out for the next push
+        self._lock = threading.Condition()
+        self._credits = 0
+        self._busy = False  # an update in progress
+        self._push_requested = False
+        self._snapshot: dict[str, torch.Tensor] | None = None
+        self._stopping = False
+        self._thread: threading.Thread | None = None
 
     def serve(self, served: torch.nn.Module) -> None:
         """Go on with another module in service (a new flight's): it gets the learner's actor."""
+        if self.cfg.background:
+            self.drain()
         self.served = served
         served.load_state_dict(self.algorithm.policy.state_dict())
 
@@ -128,12 +148,15 @@ class ContinualLearner:
         batch.set("next", nxt)
         flat = self.algorithm.process_batch(batch)
         if flat.numel():
-            self.buffer.extend(flat)
+            with self._lock:
+                self.buffer.extend(flat)
         return flat.numel()
 
     def step(self) -> bool:
         """The updates of one control step; True when the served policy got new weights."""
         self.steps += 1
+        if self.cfg.background:
+            return self._step_beside()
         if len(self.buffer) >= max(self.cfg.warmup, 1):
             start = time.perf_counter()
             for _ in range(self.cfg.updates_per_step):
@@ -147,8 +170,66 @@ class ContinualLearner:
             return True
         return False
 
+    def _step_beside(self) -> bool:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._learn, name="continual-learner",
+                                            daemon=True)
+            self._thread.start()
+        with self._lock:
+            if len(self.buffer) >= max(self.cfg.warmup, 1):
+                budget = self.cfg.updates_per_step * self.cfg.push_every_steps
+                self._credits = min(self._credits + self.cfg.updates_per_step, budget)
+            if self.steps % self.cfg.push_every_steps == 0:
+                self._push_requested = True
+            snapshot, self._snapshot = self._snapshot, None
+            self._lock.notify()
+        if snapshot is None:
+            return False
+        self.served.load_state_dict(snapshot)
+        self.pushes += 1
+        return True
+
+    def _learn(self) -> None:
+        """The background thread: one update per credit; the actor copied out on request."""
+        while True:
+            with self._lock:
+                self._lock.wait_for(lambda: self._credits or self._stopping)
+                if self._stopping:
+                    return
+                self._credits -= 1
+                self._busy = True
+                batch = self.buffer.sample()
+            start = time.perf_counter()
+            with torch.enable_grad():
+                losses = self.algorithm.update(batch)
+            self.update_seconds += time.perf_counter() - start
+            self.updates += 1
+            self.last_losses = {k: float(v) for k, v in losses.items()}
+            with self._lock:
+                self._busy = False
+                if self._push_requested:
+                    self._push_requested = False
+                    self._snapshot = {k: v.detach().clone() for k, v in
+                                      self.algorithm.policy.state_dict().items()}
+                self._lock.notify_all()
+
+    def drain(self, timeout_s: float = 60.0) -> bool:
+        """Wait until the background thread has used its credits; False on timeout."""
+        with self._lock:
+            return self._lock.wait_for(lambda: not (self._credits or self._busy), timeout_s)
+
+    def close(self) -> None:
+        """Stop the background thread (after its update in progress)."""
+        with self._lock:
+            self._stopping = True
+            self._lock.notify_all()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
     def summary(self) -> dict[str, Any]:
         return {"transitions": len(self.buffer), "updates": self.updates, "pushes": self.pushes,
+                "background": self.cfg.background,
                 "update_ms_mean": 1e3 * self.update_seconds / self.updates if self.updates
                 else None, "last_losses": self.last_losses}
 
