@@ -295,3 +295,13 @@ def test_continual_update_can_run_beside_the_control_loop(tmp_path):
     finally:
         learner.close()
     assert learner._thread is None
+    # a step in which no UAV was commanded and fresh adds nothing, to a new learner as well
+    from flock_torchrl.twin.continual import ContinualConfig, ContinualLearner
+
+    twin = result["twin_server"]
+    obs, action, state, _ = twin._flown
+    fresh = ContinualLearner(ContinualConfig(checkpoint=str(tmp_path / "run")),
+                             twin.policy.module, twin.task)
+    nobody = torch.zeros(1, 3, dtype=torch.bool)
+    assert fresh.add(obs, action, state, obs, state, nobody) == 0
+    assert len(fresh.buffer) == 0

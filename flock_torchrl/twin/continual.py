@@ -147,10 +147,11 @@ class ContinualLearner:
         nxt.set(("agents", "reward"), flown_reward(self.reward_task, state, next_state))
         batch.set("next", nxt)
         flat = self.algorithm.process_batch(batch)
-        if flat.numel():
+        count = flat.batch_size[0]  # not numel(): tensordict counts an empty batch as 1
+        if count:
             with self._lock:
                 self.buffer.extend(flat)
-        return flat.numel()
+        return count
 
     def step(self) -> bool:
         """The updates of one control step; True when the served policy got new weights."""

@@ -192,6 +192,9 @@ def _cells(cfg: ReportConfig) -> list[tuple[int, float, float]]:
 def _fly_cell(cfg: ReportConfig, lag: float, cell: tuple[int, float, float]) -> dict[str, Any]:
     torch.set_num_threads(1)
     k, latency, loss = cell
+    # a continual learner samples its buffer with torch's generator: seeded by the cell, a
+    # cell's flights are the same whichever process flies it, after whatever
+    torch.manual_seed(_cells(cfg).index(cell))
     return fleet_flights(cfg.variants[k], cfg, lag, latency, loss)
 
 
