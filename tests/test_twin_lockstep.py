@@ -232,12 +232,12 @@ def test_a_px4_fleet_leaves_offboard_in_an_outage_and_the_twin_engages_it_again(
 
 def test_a_px4_uav_refuses_offboard_without_a_set_point_stream(tmp_path):
     from flock_torchrl.twin.fleet import Fleet, FleetConfig
-    from flock_torchrl.twin.protocol import Encoder
+    from flock_torchrl.twin.protocol import TWIN_COMPONENT, Encoder
 
     fleet = Fleet(FleetConfig(n_agents=1, base_port=0, autopilot="px4",
                               out_dir=str(tmp_path)))
     try:
-        uav, twin = fleet.uavs[0], Encoder(255, 191)
+        uav, twin = fleet.uavs[0], Encoder(255, TWIN_COMPONENT)
         fleet.datagram(uav, twin.set_mode_offboard(uav.system_id))  # no set-point yet
         fleet.datagram(uav, twin.velocity_setpoint(10, uav.system_id, np.zeros(3)))
         fleet.datagram(uav, twin.set_mode_offboard(uav.system_id))

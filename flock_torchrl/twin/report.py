@@ -189,12 +189,13 @@ def _cells(cfg: ReportConfig) -> list[tuple[int, float, float]]:
             for lat, loss in (v.conditions or grid)]
 
 
-def _fly_cell(cfg: ReportConfig, lag: float, cell: tuple[int, float, float]) -> dict[str, Any]:
+def _fly_cell(cfg: ReportConfig, lag: float, index: int,
+              cell: tuple[int, float, float]) -> dict[str, Any]:
     torch.set_num_threads(1)
     k, latency, loss = cell
     # a continual learner samples its buffer with torch's generator: seeded by the cell, a
     # cell's flights are the same whichever process flies it, after whatever
-    torch.manual_seed(_cells(cfg).index(cell))
+    torch.manual_seed(index)
     return fleet_flights(cfg.variants[k], cfg, lag, latency, loss)
 
 
@@ -238,12 +239,13 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
         _write(out, report)  # as it goes: a stopped sweep keeps what it measured
 
     if cfg.workers == 1:
-        for cell in cells:
-            record(cell, _fly_cell(cfg, lag, cell))
+        for n, cell in enumerate(cells):
+            record(cell, _fly_cell(cfg, lag, n, cell))
     else:
         context = multiprocessing.get_context("spawn")  # no torch state forked mid-use
         with ProcessPoolExecutor(cfg.workers, mp_context=context) as pool:
-            futures = {pool.submit(_fly_cell, cfg, lag, cell): cell for cell in cells}
+            futures = {pool.submit(_fly_cell, cfg, lag, n, cell): cell
+                       for n, cell in enumerate(cells)}
             for future in as_completed(futures):
                 record(futures[future], future.result())
     report["seconds"] = time.monotonic() - start
@@ -290,10 +292,10 @@ def markdown(report: dict[str, Any]) -> str:
                      + ", ".join(f"{float(lat) * 1e3:.0f} ms ({d['command_delay_steps']} steps) "
                                  f"F1 {_fmt(_mean(d['metrics'], 'F1_arrival_rate'))}"
                                  for lat, d in delayed.items()))
-        lines += ["", "On the fleet (F1 gap: fleet minus the calibrated digital model, without "
-                      "and with the link's round trip as command delay):", "",
-                  "| latency | loss | F1 | F3 | F6 | F7 | F1 gap | delay (steps) | F1 gap, "
-                  "with delay | prediction error task / digital model |",
+        lines += ["", ("On the fleet (F1 gap: fleet minus the calibrated digital model, without "
+                       "and with the link's round trip as command delay):"), "",
+                  ("| latency | loss | F1 | F3 | F6 | F7 | F1 gap | delay (steps) | F1 gap, "
+                   "with delay | prediction error task / digital model |"),
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for f in entry["fleet"]:
             m, p = f["metrics"], f["prediction_error"]
