@@ -69,6 +69,7 @@ def test_paper_preset_uses_table_one():
     ("algo._target_=flock_torchrl.task.TaskConfig", "Algorithm"),
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
+    ("algo.action_penalty_free=-1", "action_penalty_free"),
     ("experiment.collector_workers=0", "collector_workers"),
     ("experiment.collector_workers=3", "collector_workers x env.num_envs"),
     ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
@@ -119,6 +120,30 @@ def test_tiny_training_writes_logs_checkpoints_and_policy(algo, tmp_path):
     assert find_checkpoint(tmp_path).name == "checkpoint-000000001024"
     assert (tmp_path / "logs" / "train" / "scalars" / "loss_value.csv").exists()
     assert (tmp_path / "logs" / "train" / "scalars" / "eval" / "F1_arrival_rate.csv").exists()
+
+
+def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
+    """The penalty is mean(max(|p| - free, 0)^2): 0 and no gradient inside [-free, free]."""
+    experiment = Experiment(train_config("algo.action_penalty_free=0.5"), tmp_path)
+    experiment.train()
+    algorithm = experiment.algorithm
+    torch.manual_seed(0)
+    sample = experiment.buffer.sample(64)
+    pre = algorithm._actor(sample.select(*algorithm._actor.in_keys, strict=False)).get(
+        ("agents", "action_preactivation")).detach()
+    assert pre.abs().max() > 0.05
+    gradient = {}
+    for free in (0.0, 0.05, float(pre.abs().max())):
+        algorithm.config.action_penalty_free = free
+        penalty, pre_sq = algorithm._action_penalty(sample)
+        assert torch.allclose(penalty, (pre.abs() - free).clamp(min=0).pow(2).mean())
+        assert torch.allclose(pre_sq, pre.pow(2).mean())
+        algorithm.actor_optimizer.zero_grad(set_to_none=True)
+        penalty.backward()
+        gradient[free] = sum(float(p.grad.abs().sum()) for group in
+                             algorithm.actor_optimizer.param_groups for p in group["params"]
+                             if p.grad is not None)
+    assert gradient[0.0] > 0 and gradient[0.05] > 0 and gradient[float(pre.abs().max())] == 0
 
 
 def test_resume_is_exact(tmp_path):

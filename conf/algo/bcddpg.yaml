@@ -16,4 +16,5 @@ noise_sigma_end: 0.03  # ... after noise_anneal_fraction of experiment.total_fra
 noise_anneal_fraction: 0.5
 scale_observations: true  # divide features by task constants so all are of order one
 reward_scale: 0.1  # rewards reach the critic multiplied by this
-action_penalty: 0.01  # weight of mean(pre-tanh action^2) in the actor loss; 0: off
+action_penalty: 0.01  # weight of mean(max(|pre-tanh action| - action_penalty_free, 0)^2) in the actor loss; 0: off
+action_penalty_free: 0.0  # |pre-tanh action| the penalty spares; 0: penalize all (pulls speed towards v_max / 2)

@@ -38,6 +38,7 @@ class DDPGConfig:
     scale_observations: bool = True  # bring features to order one (models/scaling.py)
     reward_scale: float = 0.1  # rewards are multiplied by this before they reach the critic
     action_penalty: float = 0.01  # weight of mean(pre-tanh action^2) in the actor loss
+    action_penalty_free: float = 0.0  # pre-tanh magnitude the penalty spares (0: all penalized)
 
     def __post_init__(self):
         if isinstance(self.network, dict):
@@ -54,6 +55,9 @@ class DDPGConfig:
                 f"algo.noise_anneal_fraction={self.noise_anneal_fraction} must be in (0, 1]")
         if self.action_penalty < 0:
             raise AlgorithmConfigError(f"algo.action_penalty={self.action_penalty} must be >= 0")
+        if self.action_penalty_free < 0:
+            raise AlgorithmConfigError(
+                f"algo.action_penalty_free={self.action_penalty_free} must be >= 0")
         if self.reward_scale <= 0:
             raise AlgorithmConfigError(f"algo.reward_scale={self.reward_scale} must be > 0")
 
@@ -134,7 +138,7 @@ class DDPG(Algorithm):
     def update(self, sample: TensorDictBase) -> dict[str, torch.Tensor]:
         losses = self.loss(sample)
         total = losses["loss_actor"] + losses["loss_value"]
-        penalty = self._action_penalty(sample)
+        penalty, preactivation_sq = self._action_penalty(sample)
         if penalty is not None:
             total = total + self.config.action_penalty * penalty
         self.actor_optimizer.zero_grad(set_to_none=True)
@@ -150,16 +154,20 @@ class DDPG(Algorithm):
                "loss_value": losses["loss_value"].detach(),
                "q_value": losses["pred_value"].mean().detach()}
         if penalty is not None:
-            out["action_preactivation_sq"] = penalty.detach()
+            out["action_preactivation_sq"] = preactivation_sq
         return out
 
-    def _action_penalty(self, sample: TensorDictBase) -> torch.Tensor | None:
-        """mean(pre-tanh action^2): keeps the actor off tanh's flat tails, where the gradient
-        vanishes; None when `action_penalty` is 0."""
+    def _action_penalty(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(mean(max(|p| - free, 0)^2), mean(p^2)) of the pre-tanh actions p, both None when
+        `action_penalty` is 0. The penalty keeps the actor off tanh's flat tails, where the
+        gradient vanishes; with `action_penalty_free` > 0 it spares |p| <= free, so it does not
+        pull actions towards the middle of their range (speed towards v_max / 2)."""
         if self.config.action_penalty == 0:
-            return None
+            return None, None
         inputs = sample.select(*self._actor.in_keys, strict=False)
-        return self._actor(inputs).get(("agents", "action_preactivation")).pow(2).mean()
+        pre = self._actor(inputs).get(("agents", "action_preactivation"))
+        excess = (pre.abs() - self.config.action_penalty_free).clamp(min=0.0)
+        return excess.pow(2).mean(), pre.detach().pow(2).mean()
 
     def _clip(self, optimizer: torch.optim.Optimizer) -> None:
         if self.hparams.max_grad_norm is not None:

@@ -65,10 +65,10 @@ class TD3(DDPG):
             loss_actor, _ = self.loss.actor_loss(sample)
             total = total + loss_actor
             out["loss_actor"] = loss_actor.detach()
-            penalty = self._action_penalty(sample)
+            penalty, preactivation_sq = self._action_penalty(sample)
             if penalty is not None:
                 total = total + self.config.action_penalty * penalty
-                out["action_preactivation_sq"] = penalty.detach()
+                out["action_preactivation_sq"] = preactivation_sq
         self.actor_optimizer.zero_grad(set_to_none=True)
         self.critic_optimizer.zero_grad(set_to_none=True)
         total.backward()
