@@ -157,7 +157,7 @@ class DDPG(Algorithm):
             out["action_preactivation_sq"] = preactivation_sq
         return out
 
-    def _action_penalty(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    def _action_penalty(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, ...]:
         """(mean(max(|p| - free, 0)^2), mean(p^2)) of the pre-tanh actions p, both None when
         `action_penalty` is 0. The penalty keeps the actor off tanh's flat tails, where the
         gradient vanishes; with `action_penalty_free` > 0 it spares |p| <= free, so it does not
