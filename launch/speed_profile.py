@@ -1,5 +1,6 @@
 """How fast trained policies fly: mean commanded speed (fraction of v_max) of flying UAVs and the
-end state, on 200 layouts without obstacles and with M = 6 (crashes on, deterministic policy).
+end state, on 200 layouts without obstacles and with M = 6 and 10 (crashes on, deterministic
+policy). Collisions are split by what was hit: an obstacle or another UAV (both: obstacle).
 
     python launch/speed_profile.py results/train_seeds01/bcddpg_seed0_best.pt [more policies]
 """
@@ -24,6 +25,7 @@ def profile(path: str, n_obstacles: int, episodes: int = 200, seed: int = 5) -> 
     env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
                                  trained.history_length)
     speeds = []
+    hit_obstacle = torch.zeros(episodes, task.n_agents, dtype=torch.bool)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset(layouts_td(task, episodes, seed), set_state=True)
         for _ in range(task.max_steps):
@@ -31,21 +33,31 @@ def profile(path: str, n_obstacles: int, episodes: int = 200, seed: int = 5) -> 
             flying = td["agents", "status"] == 0
             speeds.append((td["agents", "action"][..., 0][flying] + 1) / 2)
             td = step_mdp(env.step(td), keep_other=True)
+            collided_now = flying & (td["agents", "status"] == 2)
+            hit_obstacle |= collided_now & (surface_distance(td) < task.d3).any(-1)
     status = td["agents", "status"]
     return {"speed": float(torch.cat(speeds).mean()), "arrived": float((status == 1).float().mean()),
             "collided": float((status == 2).float().mean()),
+            "obstacle": float(hit_obstacle.float().mean()),
             "stray": float((status == 0).float().mean())}
+
+
+def surface_distance(td) -> torch.Tensor:
+    """`[B, N, M]` distance of each UAV to each obstacle's surface."""
+    offset = td["agents", "pos"].unsqueeze(-2) - td["obstacle_pos"].unsqueeze(-3)
+    return offset.norm(dim=-1) - td["obstacle_radius"].unsqueeze(-2)
 
 
 def main(paths: list[str]) -> None:
     torch.set_num_threads(1)
     print("threads: 1; speed = mean commanded speed / v_max of flying UAVs (v_min = 0)")
-    print(f"{'policy':60s} {'M':>2s} {'speed':>6s} {'arrived':>8s} {'collided':>9s} {'stray':>6s}")
+    print(f"{'policy':60s} {'M':>2s} {'speed':>6s} {'arrived':>8s} {'collided':>9s} "
+          f"{'obstacle':>9s} {'UAV':>6s} {'stray':>6s}")
     for path in paths:
-        for m in (0, 6):
+        for m in (0, 6, 10):
             r = profile(path, m)
             print(f"{path:60s} {m:2d} {r['speed']:6.3f} {r['arrived']:8.3f} {r['collided']:9.3f} "
-                  f"{r['stray']:6.3f}")
+                  f"{r['obstacle']:9.3f} {r['collided'] - r['obstacle']:6.3f} {r['stray']:6.3f}")
 
 
 if __name__ == "__main__":
