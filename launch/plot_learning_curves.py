@@ -1,6 +1,8 @@
-"""Plot the periodic-evaluation F1 of training runs against frames and training time.
+"""Plot a periodic-evaluation metric of training runs against frames and training time.
 
-    python launch/plot_learning_curves.py OUT.png LABEL=RUN_DIR [LABEL=RUN_DIR ...]
+    python launch/plot_learning_curves.py OUT.png [--metric=eval/F8_normalized_velocity] LABEL=RUN_DIR [...]
+
+The metric is a scalar the run logged (default: eval/F1_arrival_rate).
 """
 
 import sys
@@ -9,7 +11,12 @@ from pathlib import Path
 from flock_torchrl.report import plot_learning_curves
 
 if __name__ == "__main__":
-    if len(sys.argv) < 3 or any("=" not in arg for arg in sys.argv[2:]):
+    args = sys.argv[2:]
+    metric = "eval/F1_arrival_rate"
+    if args and args[0].startswith("--metric="):
+        metric = args.pop(0).split("=", 1)[1]
+    if len(sys.argv) < 3 or not args or any("=" not in arg for arg in args):
         sys.exit(__doc__)
-    runs = dict(arg.split("=", 1) for arg in sys.argv[2:])
-    plot_learning_curves({label: Path(run) for label, run in runs.items()}, Path(sys.argv[1]))
+    runs = dict(arg.split("=", 1) for arg in args)
+    plot_learning_curves({label: Path(run) for label, run in runs.items()}, Path(sys.argv[1]),
+                         metric)

@@ -1,0 +1,3 @@
+- policies=[results/recipes/free2_seed0_best.pt,results/recipes/free2_seed1_best.pt]
+- n_obstacles=[6,8,10]
+- save_trajectories=false
