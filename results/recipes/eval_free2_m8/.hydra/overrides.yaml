@@ -1,0 +1,2 @@
+- policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt]
+- save_trajectories=false
