@@ -297,7 +297,8 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
 @pytest.mark.parametrize("name", ["train_seed0/bcddpg_seed0_best.pt",
                                   "train_seed0/ddpg_seed0_best.pt",
                                   *[f"train_r200/{a}_seed{s}_best.pt" for a in ("bcddpg", "ddpg")
-                                    for s in (0, 1, 2)]])
+                                    for s in (0, 1, 2)],
+                                  *[f"recipes/free2_m8_seed{s}_best.pt" for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
@@ -333,13 +334,16 @@ def test_training_with_two_collector_processes_runs_and_resumes(tmp_path):
     assert load_trained_policy(tmp_path).frames == 1024
 
 
-def test_flock_eval_reproduces_the_committed_bcddpg_figure(tmp_path):
-    """The protocol's M = 6 row of results/train_r200 from the committed actor alone."""
-    committed = json.loads((RESULTS / "train_r200" / "eval" / "metrics.json").read_text())
-    expected = committed["metrics"]["bcddpg_seed0"]["6"]
-    cfg = EvalConfig(policies=[str(RESULTS / "train_r200" / "bcddpg_seed0_best.pt")],
-                     n_obstacles=[6], episodes=committed["config"]["episodes"],
-                     scene_obstacles=6)
-    got = evaluate(cfg, tmp_path)["bcddpg_seed0"]["6"]
+@pytest.mark.parametrize("folder, policy, label, m", [
+    ("train_r200/eval", "train_r200/bcddpg_seed0_best.pt", "bcddpg_seed0", 6),
+    ("recipes/eval_free2_m8", "recipes/free2_m8_seed1_best.pt", "bcddpg_seed1", 10),
+])
+def test_flock_eval_reproduces_the_committed_bcddpg_figure(folder, policy, label, m, tmp_path):
+    """A protocol row of a committed report from the committed actor alone."""
+    committed = json.loads((RESULTS / folder / "metrics.json").read_text())
+    expected = committed["metrics"][label][str(m)]
+    cfg = EvalConfig(policies=[str(RESULTS / policy)], n_obstacles=[m],
+                     episodes=committed["config"]["episodes"], scene_obstacles=m)
+    got = evaluate(cfg, tmp_path)[label][str(m)]
     for metric in ("F1_arrival_rate", "F3_collision_rate", "F7_neighbour_distance"):
         assert got[metric]["mean"] == pytest.approx(expected[metric]["mean"], abs=1e-6), metric
