@@ -2,6 +2,10 @@ policies:
 - results/recipes/free2_m8_seed0_best.pt
 - results/recipes/free2_m8_seed1_best.pt
 - results/recipes/free2_m8_seed2_best.pt
+- results/recipes/ddpg_free2_m8_seed0_best.pt
+- results/recipes/ddpg_free2_m8_seed1_best.pt
+- results/recipes/ddpg_free2_m8_seed2_best.pt
+- apf_tight
 n_obstacles:
 - 5
 - 6

@@ -113,12 +113,12 @@ hydra:
     - hydra.run.dir=results/recipes/eval_free2_m8
     - hydra.mode=RUN
     task:
-    - policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt]
+    - policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt,results/recipes/ddpg_free2_m8_seed0_best.pt,results/recipes/ddpg_free2_m8_seed1_best.pt,results/recipes/ddpg_free2_m8_seed2_best.pt,apf_tight]
     - save_trajectories=false
   job:
     name: evaluate
     chdir: false
-    override_dirname: policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt],save_trajectories=false
+    override_dirname: policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt,results/recipes/ddpg_free2_m8_seed0_best.pt,results/recipes/ddpg_free2_m8_seed1_best.pt,results/recipes/ddpg_free2_m8_seed2_best.pt,apf_tight],save_trajectories=false
     id: ???
     num: ???
     config_name: eval

@@ -1,2 +1,2 @@
-- policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt]
+- policies=[results/recipes/free2_m8_seed0_best.pt,results/recipes/free2_m8_seed1_best.pt,results/recipes/free2_m8_seed2_best.pt,results/recipes/ddpg_free2_m8_seed0_best.pt,results/recipes/ddpg_free2_m8_seed1_best.pt,results/recipes/ddpg_free2_m8_seed2_best.pt,apf_tight]
 - save_trajectories=false
