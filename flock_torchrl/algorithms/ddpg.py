@@ -37,7 +37,7 @@ class DDPGConfig:
     noise_anneal_fraction: float = 0.5
     scale_observations: bool = True  # bring features to order one (models/scaling.py)
     reward_scale: float = 0.1  # rewards are multiplied by this before they reach the critic
-    action_penalty: float = 0.01  # weight of mean(pre-tanh action^2) in the actor loss
+    action_penalty: float = 0.01  # weight of the pre-tanh action penalty in the actor loss
     action_penalty_free: float = 0.0  # pre-tanh magnitude the penalty spares (0: all penalized)
 
     def __post_init__(self):
