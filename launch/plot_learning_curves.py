@@ -15,7 +15,7 @@ if __name__ == "__main__":
     metric = "eval/F1_arrival_rate"
     if args and args[0].startswith("--metric="):
         metric = args.pop(0).split("=", 1)[1]
-    if len(sys.argv) < 3 or not args or any("=" not in arg for arg in args):
+    if not args or any("=" not in arg for arg in args):
         sys.exit(__doc__)
     runs = dict(arg.split("=", 1) for arg in args)
     plot_learning_curves({label: Path(run) for label, run in runs.items()}, Path(sys.argv[1]),

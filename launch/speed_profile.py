@@ -12,6 +12,7 @@ import sys
 import torch
 
 from flock_torchrl.checkpoint import load_trained_policy
+from flock_torchrl.dynamics import obstacle_surface_distance
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.rollout import layouts_td
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
@@ -34,18 +35,14 @@ def profile(path: str, n_obstacles: int, episodes: int = 200, seed: int = 5) -> 
             speeds.append((td["agents", "action"][..., 0][flying] + 1) / 2)
             td = step_mdp(env.step(td), keep_other=True)
             collided_now = flying & (td["agents", "status"] == 2)
-            hit_obstacle |= collided_now & (surface_distance(td) < task.d3).any(-1)
+            surface = obstacle_surface_distance(td["agents", "pos"], td["obstacle_pos"],
+                                                td["obstacle_radius"])
+            hit_obstacle |= collided_now & (surface < task.d3).any(-1)
     status = td["agents", "status"]
     return {"speed": float(torch.cat(speeds).mean()), "arrived": float((status == 1).float().mean()),
             "collided": float((status == 2).float().mean()),
             "obstacle": float(hit_obstacle.float().mean()),
             "stray": float((status == 0).float().mean())}
-
-
-def surface_distance(td) -> torch.Tensor:
-    """`[B, N, M]` distance of each UAV to each obstacle's surface."""
-    offset = td["agents", "pos"].unsqueeze(-2) - td["obstacle_pos"].unsqueeze(-3)
-    return offset.norm(dim=-1) - td["obstacle_radius"].unsqueeze(-2)
 
 
 def main(paths: list[str]) -> None:
