@@ -62,6 +62,7 @@ class ExperimentConfig:
     gamma: float = 0.9  # discount (paper: 0.9)
     actor_lr: float = 1e-3  # (paper: 1e-3)
     critic_lr: float = 5e-3  # (paper: 5e-3)
+    lr_end_fraction: float = 1.0  # learning rates fall linearly to this fraction at total_frames
     tau: float = 0.01  # soft target update (paper: 0.01)
     max_grad_norm: float | None = 10.0  # gradient clipping; null: none
     collector_workers: int = 1  # > 1: torchrl MultiSyncCollector, env.num_envs episodes each
@@ -167,6 +168,9 @@ class TrainConfig:
             value = getattr(exp, name)
             if not 0 < value <= 1:
                 raise TrainConfigError(f"experiment.{name}={value!r} must be in (0, 1]")
+        if not 0 <= exp.lr_end_fraction <= 1:
+            raise TrainConfigError(f"experiment.lr_end_fraction={exp.lr_end_fraction!r} must be "
+                                   f"in [0, 1]")
         if not 0 <= exp.gamma < 1:
             raise TrainConfigError(f"experiment.gamma={exp.gamma!r} must be in [0, 1)")
         if env.crash_on_after_frames is not None and env.crash_on_after_frames < 0:

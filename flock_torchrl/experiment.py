@@ -16,7 +16,7 @@ from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDic
 from tqdm import tqdm
 
 from flock_torchrl.algorithms.common import TrainingHyperparameters
-from flock_torchrl.config import TrainConfig
+from flock_torchrl.config import TrainConfig, TrainConfigError
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.factory import env_info_for, make_training_env
 from flock_torchrl.metrics import evaluate_metrics
@@ -50,6 +50,12 @@ class Experiment:
                                           max_grad_norm=exp.max_grad_norm)
         self.algorithm = cfg.algorithm_class()(cfg.algorithm_config(), env_info, hparams,
                                                self.device)
+        if exp.lr_end_fraction != 1.0:
+            try:
+                self.algorithm.set_learning_rate_scale(1.0)
+            except NotImplementedError as error:
+                raise TrainConfigError(f"experiment.lr_end_fraction={exp.lr_end_fraction}: "
+                                       f"{error}") from error
         self.workers = exp.collector_workers
         # exact resume needs the env's episodes in this process
         self.exact_resume = self.flocking and self.workers == 1
@@ -140,6 +146,9 @@ class Experiment:
         self.algorithm.after_collection(batch.numel())
         stats = self._batch_stats(batch)
         stats.update(self._episode_returns(batch))
+        if exp.lr_end_fraction != 1.0:
+            stats["lr_scale"] = self._lr_scale()
+            self.algorithm.set_learning_rate_scale(stats["lr_scale"])
         if counters["frames"] < exp.warmup_frames:
             return stats
         update_start = time.perf_counter()
@@ -161,6 +170,14 @@ class Experiment:
         stats.update({k: v / max(exp.updates_per_batch, 1) for k, v in totals.items()})
         stats["updates_per_s"] = exp.updates_per_batch / max(elapsed, 1e-9)
         return stats
+
+    def _lr_scale(self) -> float:
+        """Learning-rate factor at the current frame count: 1 at the start, falling linearly to
+        `experiment.lr_end_fraction` at total_frames (a function of the counter, so a resumed
+        run continues the same schedule)."""
+        exp = self.cfg.experiment
+        progress = min(1.0, self.counters["frames"] / exp.total_frames)
+        return 1.0 - (1.0 - exp.lr_end_fraction) * progress
 
     def _batch_stats(self, batch: TensorDictBase) -> dict:
         active = batch["agents", "status"] == 0

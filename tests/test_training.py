@@ -70,6 +70,7 @@ def test_paper_preset_uses_table_one():
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
+    ("experiment.lr_end_fraction=1.5", "lr_end_fraction"),
     ("experiment.collector_workers=0", "collector_workers"),
     ("experiment.collector_workers=3", "collector_workers x env.num_envs"),
     ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
@@ -146,12 +147,14 @@ def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
     assert gradient[0.0] > 0 and gradient[0.05] > 0 and gradient[float(pre.abs().max())] == 0
 
 
-def test_resume_is_exact(tmp_path):
-    straight = Experiment(train_config(), tmp_path / "straight")
+@pytest.mark.parametrize("schedule", [[], ["experiment.lr_end_fraction=0.1"]],
+                         ids=["constant_lr", "falling_lr"])
+def test_resume_is_exact(schedule, tmp_path):
+    straight = Experiment(train_config(*schedule), tmp_path / "straight")
     straight.train()
-    first = Experiment(train_config(), tmp_path / "split")
+    first = Experiment(train_config(*schedule), tmp_path / "split")
     first.train(stop_after_frames=512)
-    second = Experiment(train_config(), tmp_path / "split")
+    second = Experiment(train_config(*schedule), tmp_path / "split")
     restore(second, tmp_path / "split")
     assert second.counters["frames"] == 512
     second.train()
@@ -159,6 +162,12 @@ def test_resume_is_exact(tmp_path):
     assert expected.keys() == got.keys()
     for name in expected:
         assert torch.equal(expected[name], got[name]), name
+    # the last batch (frame 1024 of 1024) trained at lr_end_fraction of the configured rates
+    end = 0.1 if schedule else 1.0
+    for run_ in (straight, second):
+        algorithm = run_.algorithm
+        assert algorithm.actor_optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * end)
+        assert algorithm.critic_optimizer.param_groups[0]["lr"] == pytest.approx(5e-3 * end)
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):

@@ -10,6 +10,7 @@ buffer_size: 100000  # agent transitions kept (paper: 1e5)
 gamma: 0.9  # discount (paper: 0.9)
 actor_lr: 0.001  # (paper: 1e-3)
 critic_lr: 0.005  # (paper: 5e-3)
+lr_end_fraction: 1.0  # learning rates fall linearly to this fraction of theirs at total_frames; 1: constant
 tau: 0.01  # soft target update rate (paper: 0.01)
 max_grad_norm: 10.0  # gradient-norm clip for each optimizer; null: no clipping
 collector_workers: 1  # > 1: that many collector processes (MultiSyncCollector), env.num_envs episodes each

@@ -80,6 +80,11 @@ class Algorithm(abc.ABC):
     def after_collection(self, frames: int) -> None:
         """Called once per collected batch with its frame count (noise annealing and the like)."""
 
+    def set_learning_rate_scale(self, scale: float) -> None:
+        """Set every learning rate to `scale` times its configured value (the loop calls this
+        before each batch's updates when `experiment.lr_end_fraction` < 1)."""
+        raise NotImplementedError(f"{type(self).__name__} has no learning-rate schedule")
+
     @abc.abstractmethod
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue training: networks, targets, optimizers, noise."""

@@ -177,6 +177,12 @@ class DDPG(Algorithm):
     def after_collection(self, frames: int) -> None:
         self.noise.step(frames)
 
+    def set_learning_rate_scale(self, scale: float) -> None:
+        for optimizer, lr in ((self.actor_optimizer, self.hparams.actor_lr),
+                              (self.critic_optimizer, self.hparams.critic_lr)):
+            for group in optimizer.param_groups:
+                group["lr"] = lr * scale
+
     def state_dict(self) -> dict[str, Any]:
         return {"loss": self.loss.state_dict(), "noise": self.noise.state_dict(),
                 "actor_optimizer": self.actor_optimizer.state_dict(),

@@ -169,6 +169,10 @@ class PPO(Algorithm):
             out["entropy"] = losses["entropy"].detach()
         return out
 
+    def set_learning_rate_scale(self, scale: float) -> None:
+        actor, value = self.optimizer.param_groups
+        actor["lr"], value["lr"] = self.hparams.actor_lr * scale, self.hparams.critic_lr * scale
+
     def state_dict(self) -> dict[str, Any]:
         return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
 
