@@ -210,11 +210,7 @@ class Experiment:
             score = self._evaluate_return()
             metrics = {"episode_return": {"mean": score}}
         else:
-            env = with_neighbour_history(
-                FlockingEnv(num_envs=self.cfg.experiment.eval_episodes, device=self.device,
-                            task=self.eval_task), self.cfg.env.history_length)
-            traj = fly_episodes(env, self.algorithm.policy, self.eval_layouts)
-            metrics = evaluate_metrics(traj, self.eval_task)
+            metrics = self._flocking_metrics(self.algorithm.policy)
             score = metrics["F1_arrival_rate"]["mean"]
         # the score: F1 on the flocking task, the mean episode return on another
         if score > self.counters.get("best_eval_score", -math.inf):
@@ -223,8 +219,17 @@ class Experiment:
             self.counters["best_eval_score"] = score
             self.counters["best_eval_frames"] = self.counters["frames"]
             save_policy(self, self.run_dir / BEST_POLICY)
-        return {f"eval/{name}": entry["mean"] for name, entry in metrics.items()
-                if isinstance(entry, dict) and entry.get("mean") is not None}
+        scalars = _means(metrics, "eval")
+        if self.cfg.env.kind != "vmas":
+            for label, policy in self.algorithm.extra_eval_policies().items():
+                scalars.update(_means(self._flocking_metrics(policy), f"eval_{label}"))
+        return scalars
+
+    def _flocking_metrics(self, policy) -> dict:
+        env = with_neighbour_history(
+            FlockingEnv(num_envs=self.cfg.experiment.eval_episodes, device=self.device,
+                        task=self.eval_task), self.cfg.env.history_length)
+        return evaluate_metrics(fly_episodes(env, policy, self.eval_layouts), self.eval_task)
 
     @torch.no_grad()
     def _evaluate_return(self) -> float:
@@ -250,3 +255,8 @@ class Experiment:
 
     def _on_signal(self, signum, frame) -> None:
         self._stop_signal = signal.Signals(signum).name
+
+
+def _means(metrics: dict, prefix: str) -> dict[str, float]:
+    return {f"{prefix}/{name}": entry["mean"] for name, entry in metrics.items()
+            if isinstance(entry, dict) and entry.get("mean") is not None}

@@ -71,6 +71,7 @@ def test_paper_preset_uses_table_one():
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
     ("experiment.lr_end_fraction=1.5", "lr_end_fraction"),
+    ("algo.policy_average_tau=2", "policy_average_tau"),
     ("experiment.collector_workers=0", "collector_workers"),
     ("experiment.collector_workers=3", "collector_workers x env.num_envs"),
     ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
@@ -147,8 +148,34 @@ def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
     assert gradient[0.0] > 0 and gradient[0.05] > 0 and gradient[float(pre.abs().max())] == 0
 
 
-@pytest.mark.parametrize("schedule", [[], ["experiment.lr_end_fraction=0.1"]],
-                         ids=["constant_lr", "falling_lr"])
+def test_averaged_policy_is_an_exponential_average_of_the_actor(tmp_path):
+    """tau = 1 follows the actor exactly; tau = 0.2 moves off the start without reaching it.
+    The average is what is evaluated and saved; the online actor is logged beside it."""
+    follow = Experiment(train_config("algo.policy_average_tau=1.0"), tmp_path / "follow")
+    follow.train()
+    for average, online in zip(follow.algorithm.policy.parameters(),
+                               follow.algorithm._actor.parameters()):
+        assert torch.equal(average, online)
+    slow = Experiment(train_config("algo.policy_average_tau=0.2"), tmp_path / "slow")
+    start = [p.clone() for p in slow.algorithm.policy.parameters()]
+    slow.train()
+    moved = list(slow.algorithm.policy.parameters())
+    online = list(slow.algorithm._actor.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(moved, start))
+    assert any(not torch.equal(a, b) for a, b in zip(moved, online))
+    saved = load_trained_policy(tmp_path / "slow").module.state_dict()
+    for name, value in slow.algorithm.policy.state_dict().items():
+        assert torch.equal(saved[name], value), name
+    scalars = tmp_path / "slow" / "logs" / "train" / "scalars"
+    assert (scalars / "eval_online" / "F1_arrival_rate.csv").exists()
+    followed = tmp_path / "follow" / "logs" / "train" / "scalars"
+    assert ((followed / "eval" / "F1_arrival_rate.csv").read_text()
+            == (followed / "eval_online" / "F1_arrival_rate.csv").read_text())
+
+
+@pytest.mark.parametrize("schedule", [[], ["experiment.lr_end_fraction=0.1"],
+                                      ["algo.policy_average_tau=0.05"]],
+                         ids=["constant_lr", "falling_lr", "averaged_policy"])
 def test_resume_is_exact(schedule, tmp_path):
     straight = Experiment(train_config(*schedule), tmp_path / "straight")
     straight.train()
@@ -162,8 +189,10 @@ def test_resume_is_exact(schedule, tmp_path):
     assert expected.keys() == got.keys()
     for name in expected:
         assert torch.equal(expected[name], got[name]), name
+    for name, value in straight.algorithm.policy.state_dict().items():
+        assert torch.equal(value, second.algorithm.policy.state_dict()[name]), name
     # the last batch (frame 1024 of 1024) trained at lr_end_fraction of the configured rates
-    end = 0.1 if schedule else 1.0
+    end = 0.1 if "experiment.lr_end_fraction=0.1" in schedule else 1.0
     for run_ in (straight, second):
         algorithm = run_.algorithm
         assert algorithm.actor_optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * end)

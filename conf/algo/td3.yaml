@@ -18,6 +18,7 @@ scale_observations: true  # divide features by task constants so all are of orde
 reward_scale: 0.1  # rewards reach the critics multiplied by this
 action_penalty: 0.01  # weight of mean(max(|pre-tanh action| - action_penalty_free, 0)^2) in the actor loss; 0: off
 action_penalty_free: 0.0  # |pre-tanh action| the penalty spares; 0: penalize all (pulls speed towards v_max / 2)
+policy_average_tau: 0.0  # > 0: the deployed and evaluated policy is an exponential average of the actor's weights, this rate per update (the online actor explores; its periodic F1 is logged as eval_online/); 0: the actor itself
 num_critics: 2  # twin critics; the target is the smallest estimate
 policy_noise: 0.2  # std of the clipped noise on the target actor's action
 noise_clip: 0.5  # that noise lies in [-noise_clip, noise_clip]

@@ -69,6 +69,11 @@ class Algorithm(abc.ABC):
     def exploration_policy(self) -> TensorDictModuleBase:
         """The actor used by the collector during training."""
 
+    def extra_eval_policies(self) -> dict[str, TensorDictModuleBase]:
+        """Other deterministic actors the periodic evaluation also flies, logged under
+        `eval_<name>/` (for example the online actor beside a weight-averaged `policy`)."""
+        return {}
+
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """What of a collected batch `[B, T]` goes into the replay buffer (default: all of it)."""
         return batch.reshape(-1)

@@ -6,6 +6,7 @@ optimizers for actor and critic, and `AdditiveGaussianModule` exploration anneal
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +40,7 @@ class DDPGConfig:
     reward_scale: float = 0.1  # rewards are multiplied by this before they reach the critic
     action_penalty: float = 0.01  # weight of the pre-tanh action penalty in the actor loss
     action_penalty_free: float = 0.0  # pre-tanh magnitude the penalty spares (0: all penalized)
+    policy_average_tau: float = 0.0  # > 0: deploy an exponential average of the actor's weights
 
     def __post_init__(self):
         if isinstance(self.network, dict):
@@ -58,6 +60,9 @@ class DDPGConfig:
         if self.action_penalty_free < 0:
             raise AlgorithmConfigError(
                 f"algo.action_penalty_free={self.action_penalty_free} must be >= 0")
+        if not 0 <= self.policy_average_tau <= 1:
+            raise AlgorithmConfigError(
+                f"algo.policy_average_tau={self.policy_average_tau} must be in [0, 1]")
         if self.reward_scale <= 0:
             raise AlgorithmConfigError(f"algo.reward_scale={self.reward_scale} must be > 0")
 
@@ -107,6 +112,11 @@ class DDPG(Algorithm):
             annealing_num_steps=max(1, int(hparams.total_frames * config.noise_anneal_fraction)),
             device=device)
         self._actor = actor
+        # the deployed policy: the actor's weights averaged over updates (weight averaging
+        # damps the policy's swings between updates); the online actor still explores
+        self._average_actor = None
+        if config.policy_average_tau > 0:
+            self._average_actor = copy.deepcopy(actor).requires_grad_(False)
         self._exploration = TensorDictSequential(actor, self.noise)
         self._observation_keys = (OBS_KEYS + (["neighbour_history"] if config.actor == "bcddpg"
                                               else [])) if native else ["observation"]
@@ -123,7 +133,16 @@ class DDPG(Algorithm):
 
     @property
     def policy(self):
-        return self._actor
+        return self._actor if self._average_actor is None else self._average_actor
+
+    def extra_eval_policies(self) -> dict:
+        return {} if self._average_actor is None else {"online": self._actor}
+
+    @torch.no_grad()
+    def _update_average(self) -> None:
+        if self._average_actor is not None:
+            for average, online in zip(self._average_actor.parameters(), self._actor.parameters()):
+                average.lerp_(online, self.config.policy_average_tau)
 
     @property
     def exploration_policy(self):
@@ -150,6 +169,7 @@ class DDPG(Algorithm):
             self._clip(optimizer)
             optimizer.step()
         self.target_updater.step()
+        self._update_average()
         out = {"loss_actor": losses["loss_actor"].detach(),
                "loss_value": losses["loss_value"].detach(),
                "q_value": losses["pred_value"].mean().detach()}
@@ -184,12 +204,19 @@ class DDPG(Algorithm):
                 group["lr"] = lr * scale
 
     def state_dict(self) -> dict[str, Any]:
-        return {"loss": self.loss.state_dict(), "noise": self.noise.state_dict(),
-                "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict()}
+        state = {"loss": self.loss.state_dict(), "noise": self.noise.state_dict(),
+                 "actor_optimizer": self.actor_optimizer.state_dict(),
+                 "critic_optimizer": self.critic_optimizer.state_dict()}
+        if self._average_actor is not None:
+            state["average_actor"] = self._average_actor.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
         self.noise.load_state_dict(state["noise"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        if self._average_actor is not None:
+            # a run that did not average (init_from) starts the average at its actor
+            self._average_actor.load_state_dict(state.get("average_actor",
+                                                          self._actor.state_dict()))

@@ -78,6 +78,7 @@ class TD3(DDPG):
             self._clip(self.actor_optimizer)
             self.actor_optimizer.step()
             self.target_updater.step()
+            self._update_average()
         return out
 
     def state_dict(self) -> dict[str, Any]:
