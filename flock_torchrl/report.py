@@ -162,12 +162,14 @@ def read_scalar(run_dir: Path, name: str) -> list[tuple[int, float]]:
     return [(int(float(step)), float(value)) for step, value in rows]
 
 
-def plot_learning_curves(runs: dict[str, Path], path: Path,
+def plot_learning_curves(runs: dict[str, Path | tuple[Path, str]], path: Path,
                          metric: str = "eval/F1_arrival_rate") -> None:
-    """The periodic evaluation's `metric` of each run against frames and against training time."""
+    """The periodic evaluation's `metric` of each run against frames and against training time;
+    a run given as (folder, scalar) plots that scalar instead (e.g. `eval_online/...`)."""
     fig, (by_frames, by_time) = plt.subplots(1, 2, figsize=(11, 3.8))
-    for index, (label, run_dir) in enumerate(runs.items()):
-        curve = read_scalar(run_dir, metric)
+    for index, (label, run) in enumerate(runs.items()):
+        run_dir, scalar = run if isinstance(run, tuple) else (run, metric)
+        curve = read_scalar(run_dir, scalar)
         if not curve:
             continue
         seconds = dict(read_scalar(run_dir, "train_seconds"))

@@ -1,8 +1,9 @@
 """Plot a periodic-evaluation metric of training runs against frames and training time.
 
-    python launch/plot_learning_curves.py OUT.png [--metric=eval/F8_normalized_velocity] LABEL=RUN_DIR [...]
+    python launch/plot_learning_curves.py OUT.png [--metric=eval/F8_normalized_velocity] LABEL=RUN_DIR[@SCALAR] [...]
 
-The metric is a scalar the run logged (default: eval/F1_arrival_rate).
+The metric is a scalar the run logged (default: eval/F1_arrival_rate); RUN_DIR@SCALAR plots
+another scalar of that run (eval_online/F1_arrival_rate: the online actor beside an average).
 """
 
 import sys
@@ -17,6 +18,8 @@ if __name__ == "__main__":
         metric = args.pop(0).split("=", 1)[1]
     if not args or any("=" not in arg for arg in args):
         sys.exit(__doc__)
-    runs = dict(arg.split("=", 1) for arg in args)
-    plot_learning_curves({label: Path(run) for label, run in runs.items()}, Path(sys.argv[1]),
-                         metric)
+    runs = {}
+    for label, run in (arg.split("=", 1) for arg in args):
+        folder, _, scalar = run.partition("@")
+        runs[label] = (Path(folder), scalar) if scalar else Path(folder)
+    plot_learning_curves(runs, Path(sys.argv[1]), metric)

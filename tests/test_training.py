@@ -41,13 +41,23 @@ def parameters(experiment):
 # ---------------------------------------------------------------- configs
 @pytest.mark.parametrize("group, options", [
     ("env", ["flocking"]), ("algo", ["bcddpg", "ddpg"]),
-    ("experiment", ["default", "quick", "paper"]), ("logger", ["csv", "tensorboard", "wandb"]),
+    ("experiment", ["default", "quick", "paper", "m8_averaged"]), ("logger", ["csv", "tensorboard", "wandb"]),
 ])
 def test_every_config_group_composes(group, options):
     for option in options:
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
             cfg = train_config_from_hydra(compose("config", overrides=[f"{group}={option}"]))
         assert cfg.experiment.total_frames > 0
+
+
+@pytest.mark.parametrize("algo", ["bcddpg", "ddpg"])
+def test_m8_averaged_preset_sets_the_recipe(algo):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = train_config_from_hydra(compose("config", overrides=["experiment=m8_averaged",
+                                                                   f"algo={algo}"]))
+    assert cfg.env.n_obstacles == 8 and cfg.algo_name == algo
+    assert (cfg.algo["action_penalty_free"], cfg.algo["policy_average_tau"]) == (2.0, 0.001)
+    assert cfg.experiment.total_frames == 2_000_000
 
 
 def test_paper_preset_uses_table_one():
