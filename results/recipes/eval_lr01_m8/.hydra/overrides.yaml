@@ -1,0 +1,2 @@
+- policies=[results/recipes/lr01_m8_seed0_best.pt,results/recipes/lr01_m8_seed1_best.pt]
+- save_trajectories=false
