@@ -1,0 +1,2 @@
+- policies=[results/recipes/bcddpg_avg_m8_seed0_best.pt,results/recipes/bcddpg_avg_m8_seed1_best.pt,results/recipes/bcddpg_avg_m8_seed2_best.pt,results/recipes/ddpg_avg_m8_seed0_best.pt,results/recipes/ddpg_avg_m8_seed1_best.pt,results/recipes/ddpg_avg_m8_seed2_best.pt,apf_tight]
+- save_trajectories=false
