@@ -346,7 +346,9 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   "train_seed0/ddpg_seed0_best.pt",
                                   *[f"train_r200/{a}_seed{s}_best.pt" for a in ("bcddpg", "ddpg")
                                     for s in (0, 1, 2)],
-                                  *[f"recipes/free2_m8_seed{s}_best.pt" for s in (0, 1, 2)]])
+                                  *[f"recipes/free2_m8_seed{s}_best.pt" for s in (0, 1, 2)],
+                                  *[f"recipes/{a}_avg_m8_seed{s}_best.pt" for a in ("bcddpg", "ddpg")
+                                    for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
@@ -385,6 +387,7 @@ def test_training_with_two_collector_processes_runs_and_resumes(tmp_path):
 @pytest.mark.parametrize("folder, policy, label, m", [
     ("train_r200/eval", "train_r200/bcddpg_seed0_best.pt", "bcddpg_seed0", 6),
     ("recipes/eval_free2_m8", "recipes/free2_m8_seed1_best.pt", "bcddpg_seed1", 10),
+    ("recipes/eval_avg_m8", "recipes/bcddpg_avg_m8_seed2_best.pt", "bcddpg_seed2", 6),
 ])
 def test_flock_eval_reproduces_the_committed_bcddpg_figure(folder, policy, label, m, tmp_path):
     """A protocol row of a committed report from the committed actor alone."""
