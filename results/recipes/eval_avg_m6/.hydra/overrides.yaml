@@ -1,0 +1,2 @@
+- policies=[results/recipes/bcddpg_avg_m6_seed0_best.pt,results/recipes/bcddpg_avg_m6_seed1_best.pt]
+- save_trajectories=false
