@@ -41,7 +41,8 @@ def parameters(experiment):
 # ---------------------------------------------------------------- configs
 @pytest.mark.parametrize("group, options", [
     ("env", ["flocking"]), ("algo", ["bcddpg", "ddpg"]),
-    ("experiment", ["default", "quick", "paper", "m8_averaged"]), ("logger", ["csv", "tensorboard", "wandb"]),
+    ("experiment", ["default", "quick", "paper", "m8_averaged"]),
+    ("logger", ["csv", "tensorboard", "wandb"]),
 ])
 def test_every_config_group_composes(group, options):
     for option in options:
@@ -347,8 +348,8 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"train_r200/{a}_seed{s}_best.pt" for a in ("bcddpg", "ddpg")
                                     for s in (0, 1, 2)],
                                   *[f"recipes/free2_m8_seed{s}_best.pt" for s in (0, 1, 2)],
-                                  *[f"recipes/{a}_avg_m8_seed{s}_best.pt" for a in ("bcddpg", "ddpg")
-                                    for s in (0, 1, 2)]])
+                                  *[f"recipes/{a}_avg_m8_seed{s}_best.pt"
+                                    for a in ("bcddpg", "ddpg") for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
