@@ -71,6 +71,22 @@ def test_actions_are_in_bounds_for_every_network():
         assert q.shape == (2, 6, 1)
 
 
+@pytest.mark.parametrize("squash", [True, False])
+def test_sub_actor_proposals_are_squashed_only_when_asked(squash):
+    td = rollout()[:, 4]
+    torch.manual_seed(0)
+    net = NetworkConfig(sub_actor_squash=squash, final_layer_init=None)
+    actor = make_bcddpg_actor(observation_sizes(TaskConfig()), net, TaskConfig())
+    with torch.no_grad():
+        for module in actor.modules():  # large output layers drive linear proposals past 1
+            if isinstance(module, torch.nn.Linear) and module.out_features == 2:
+                module.weight.mul_(50.0)
+        out = actor(td.clone())
+    proposals = torch.cat([out["agents", k] for k in ("a_target", "a_neighbours", "a_obstacles")])
+    assert (proposals.abs().max() <= 1) == squash
+    assert out["agents", "action"].abs().max() <= 1
+
+
 def test_egocentric_frame_puts_the_heading_on_x():
     heading = torch.tensor([math.pi / 2])
     target = torch.tensor([[0.0, 1.0, 0.3, 0.0]])  # target straight ahead, velocity to the right

@@ -76,6 +76,8 @@ def test_paper_preset_uses_table_one():
     ("experiment.gamma=1.5", "gamma"), ("experiment.actor_lr=-1", "actor_lr"),
     ("seed=1000000", "seed"), ("+algo.wings=2", "wings"), ("algo.actor=cnn", "algo.actor"),
     ("algo.network.activation=swish", "swish"), ("env.n_agents=0", "n_agents"),
+    ("algo.network.sub_actor_squash=maybe", "sub_actor_squash=.maybe"),
+    ("algo.network.egocentric=2", "egocentric=2"),
     ("experiment.final_eval_compare=[nope]", "nope"), ("logger.backends=[paper]", "logger"),
     ("algo._target_=flock_torchrl.task.TaskConfig", "Algorithm"),
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),

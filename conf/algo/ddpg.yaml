@@ -7,6 +7,7 @@ network:
   sub_actor_widths: [64, 64]  # unused by the mlp actor
   lstm_hidden: 64  # unused by the mlp actor
   coupler_widths: [128, 128]  # unused by the mlp actor
+  sub_actor_squash: true  # unused by the mlp actor
   actor_widths: [256, 256]  # hidden widths of the actor MLP
   critic_widths: [256, 256]  # Q(s_i, a_i) hidden widths
   egocentric: true  # networks see vectors in each UAV's heading frame

@@ -7,6 +7,7 @@ network:
   sub_actor_widths: [64, 64]  # hidden widths of each BCDDPG sub-actor
   lstm_hidden: 64  # LSTM size of the neighbour sub-actor
   coupler_widths: [128, 128]  # hidden widths of the coupler
+  sub_actor_squash: true  # tanh on each sub-actor's proposed action; false: linear proposals
   actor_widths: [256, 256]  # hidden widths of the mlp actor
   critic_widths: [256, 256]  # centralized Q_i(s, a) hidden widths
   egocentric: true  # own observation in the UAV's heading frame (the others' in the world frame)

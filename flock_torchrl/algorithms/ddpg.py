@@ -77,6 +77,10 @@ def validate_actor(actor: str, network: NetworkConfig) -> None:
         raise AlgorithmConfigError(f"algo.network.{error}") from error
     if network.lstm_hidden < 1:
         raise AlgorithmConfigError(f"algo.network.lstm_hidden={network.lstm_hidden} must be >= 1")
+    for name in ("egocentric", "sub_actor_squash"):
+        if not isinstance(getattr(network, name), bool):
+            raise AlgorithmConfigError(
+                f"algo.network.{name}={getattr(network, name)!r} must be true or false")
 
 
 class DDPG(Algorithm):

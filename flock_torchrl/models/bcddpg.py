@@ -32,6 +32,7 @@ class NetworkConfig:
     sub_actor_widths: list[int] = field(default_factory=lambda: [64, 64])  # BCDDPG sub-actors
     lstm_hidden: int = 64  # BCDDPG neighbour LSTM size
     coupler_widths: list[int] = field(default_factory=lambda: [128, 128])  # BCDDPG coupler
+    sub_actor_squash: bool = True  # tanh on each BCDDPG sub-actor's proposal; false: linear
     actor_widths: list[int] = field(default_factory=lambda: [256, 256])  # plain DDPG actor
     critic_widths: list[int] = field(default_factory=lambda: [256, 256])
     egocentric: bool = True  # feed vectors in each UAV's heading frame (models/egocentric.py)
@@ -102,12 +103,13 @@ def make_bcddpg_actor(sizes: dict[str, int], net: NetworkConfig, task: TaskConfi
     encoded = ("agents", "neighbour_encoding")
     modules = _frame_modules(net, list(keys), sizes) + [
         TensorDictModule(ConcatMLP(sizes["obs_target"], action_dim, net.sub_actor_widths,
-                                   net.activation, squash=True, input_scale=scale["obs_target"]),
+                                   net.activation, squash=net.sub_actor_squash,
+                                   input_scale=scale["obs_target"]),
                          in_keys=[keys["obs_target"]], out_keys=[a_f]),
         *_neighbour_sub_actor(sizes, net, keys["neighbour_history"], encoded, a_c, action_dim,
                               scale["obs_neighbours"]),
         TensorDictModule(ConcatMLP(sizes["obs_obstacles"], action_dim, net.sub_actor_widths,
-                                   net.activation, squash=True,
+                                   net.activation, squash=net.sub_actor_squash,
                                    input_scale=scale["obs_obstacles"]),
                          in_keys=[keys["obs_obstacles"]], out_keys=[a_o]),
         TensorDictModule(ConcatMLP(3 * action_dim + sizes["observation"], action_dim,
@@ -128,7 +130,7 @@ def _neighbour_sub_actor(sizes, net, history_key, encoded, out_key, action_dim, 
     return [WindowLSTM(sizes["obs_neighbours"], net.lstm_hidden, history_key, encoded,
                        input_scale=scale),
             TensorDictModule(make_mlp(net.lstm_hidden, action_dim, net.sub_actor_widths,
-                                      net.activation, squash=True),
+                                      net.activation, squash=net.sub_actor_squash),
                              in_keys=[encoded], out_keys=[out_key])]
 
 
