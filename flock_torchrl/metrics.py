@@ -112,6 +112,29 @@ def per_episode_metrics(traj: TensorDictBase, task: TaskConfig) -> dict[str, tor
     }
 
 
+def collision_causes(traj: TensorDictBase, task: TaskConfig) -> dict[str, torch.Tensor]:
+    """What each crash of F3 hit, per episode of `traj` (batch `[E, T + 1]`), `[E]` each.
+
+    - F3_with_uav: UAVs whose first collision was within d1 of another flying UAV, / N.
+    - F3_with_obstacle: UAVs whose first collision was within d3 of an obstacle surface, / N.
+    The collision is recomputed from the positions at the step the UAV's `has_collided` turned
+    on, with the environment's rule (`dynamics.detect_collisions`). A UAV that hit both at once
+    counts in both, so their sum is at least F3.
+    """
+    pos = traj.get(("agents", "pos"))
+    status = traj.get(("agents", "status"))
+    has_collided = traj.get(("agents", "has_collided"))
+    step_pos = pos[:, 1:].to(torch.get_default_dtype())
+    surface = dyn.obstacle_surface_distance(step_pos, traj.get("obstacle_pos")[:, 1:].to(step_pos),
+                                            traj.get("obstacle_radius")[:, 1:].to(step_pos))
+    hit = dyn.detect_collisions(dyn.pairwise_distance(step_pos), surface,
+                                status[:, :-1] == dyn.FLYING, task.d1, task.d3)
+    first = has_collided[:, 1:] & ~has_collided[:, :-1]
+    n = status.shape[-1]
+    return {"F3_with_uav": (hit.with_uav & first).any(1).sum(-1).to(step_pos) / n,
+            "F3_with_obstacle": (hit.with_obstacle & first).any(1).sum(-1).to(step_pos) / n}
+
+
 def first_arrival_step(status: torch.Tensor) -> torch.Tensor:
     """`[E, N]` long: first state index t with status ARRIVED (0 for UAVs that never arrive).
 

@@ -59,3 +59,22 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
         assert saved["config"]["n_agents"] == n
         assert set(saved["metrics"]) == {"ddpg_seed0", "apf_tight", "apf_spread"}
         assert saved["config"]["policies"][0].endswith(f"_ddpg_n{n}_seed0")
+
+
+def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
+    """launch/collision_causes.py on apf_tight: each M's F3 is covered by its two causes."""
+    import json
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "launch" / "collision_causes.py"
+    out = tmp_path / "causes.json"
+    result = subprocess.run([sys.executable, str(script), str(out), "apf_tight", "--episodes",
+                             "40", "--obstacles", "6", "10"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = json.loads(out.read_text())["policies"]["apf_tight"]
+    assert set(rows) == {"6", "10"}
+    for row in rows.values():
+        f3, uav, obstacle = (row[k]["mean"] for k in
+                             ("F3_collision_rate", "F3_with_uav", "F3_with_obstacle"))
+        assert f3 > 0 and uav + obstacle >= f3 - 1e-9 and max(uav, obstacle) <= f3

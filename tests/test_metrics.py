@@ -7,7 +7,8 @@ from tensordict import TensorDict
 
 from flock_torchrl.dynamics import ARRIVED, COLLIDED, FLYING
 from flock_torchrl.envs import FlockingEnv
-from flock_torchrl.metrics import (METRIC_NAMES, aggregate, evaluate_metrics, per_episode_metrics,
+from flock_torchrl.metrics import (METRIC_NAMES, aggregate, collision_causes, evaluate_metrics,
+                                   per_episode_metrics,
                                    student_t_quantile, summarize)
 from flock_torchrl.task import TaskConfig
 
@@ -223,3 +224,31 @@ def test_without_crash_a_collided_uav_counts_as_collided_and_stray(make_scene):
     values = per_episode_metrics(traj, env.task)
     assert values["F3_collision_rate"].item() == 1.0
     assert values["F4_stray_rate"].item() == 1.0
+
+
+def test_collision_causes_name_the_obstacle(make_scene):
+    # two UAVs side by side, 0.03 apart (> d1), an obstacle straight ahead of both
+    env, td = make_scene([[[0.0, 0.0], [0.0, 0.03]]], [0.9, 0.015], [[0.2, 0.015]], [0.1])
+    causes = collision_causes(rollout(env, td, 20, [1.0, 0.0]), env.task)
+    assert causes["F3_with_obstacle"].item() == 1.0 and causes["F3_with_uav"].item() == 0.0
+
+
+def test_collision_causes_name_the_other_uav(make_scene):
+    # two UAVs head-on along x, the obstacle far off their line
+    env, td = make_scene([[[0.0, 0.0], [0.2, 0.0]]], [0.1, 0.5], [[0.1, -0.5]], [0.05])
+    heading = torch.tensor([[0.0, math.pi]])
+    td["agents", "heading"] = heading
+    td["agents", "vel"] = torch.stack((heading.cos(), heading.sin()), -1) * env.task.v_max
+    td = env.reset(td, set_state=True, set_motion=True)
+    causes = collision_causes(rollout(env, td, 20, [1.0, 0.0]), env.task)
+    assert causes["F3_with_uav"].item() == 1.0 and causes["F3_with_obstacle"].item() == 0.0
+
+
+def test_every_crash_of_straight_flight_has_a_cause():
+    env = FlockingEnv(num_envs=8, seed=0)
+    traj = rollout(env, env.reset(), env.task.max_steps, [1.0, 0.0])
+    causes, crashed = collision_causes(traj, env.task), per_episode_metrics(traj, env.task)
+    assert causes["F3_with_obstacle"].sum() > 0
+    assert (causes["F3_with_uav"] + causes["F3_with_obstacle"] >= crashed["F3_collision_rate"]).all()
+    assert (causes["F3_with_uav"] <= crashed["F3_collision_rate"]).all()
+    assert (causes["F3_with_obstacle"] <= crashed["F3_collision_rate"]).all()
