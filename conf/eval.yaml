@@ -4,7 +4,8 @@
 # Policies to compare, each one of:
 #   a registered name (greedy, random, apf_tight, apf_spread, olfati_saber),
 #   "package.module:factory" (a callable taking the TaskConfig and returning a TensorDictModule),
-#   a path to a training checkpoint or run folder (once training exists).
+#   a path to a training checkpoint, policy.pt or run folder;
+#   any of these as 'LABEL=SPEC' (quoted), to name it LABEL in the results.
 policies: [greedy, random, apf_tight, apf_spread, olfati_saber]
 n_obstacles: [5, 6, 7, 8, 9, 10]  # the obstacle counts M to test (paper: 5..10)
 episodes: 500  # episodes per policy and M (paper: 500)

@@ -87,7 +87,14 @@ class LoadedPolicy:
 
 def load_policy(spec: str, task: TaskConfig, device: str = "cpu") -> LoadedPolicy:
     """A policy from a registered name, a `package.module:factory` path, or a trained run
-    (`policy.pt`, a checkpoint folder or a run folder)."""
+    (`policy.pt`, a checkpoint folder or a run folder); `LABEL=SPEC` names it LABEL in the
+    results (`<name>_seed<k>` labels are summarized over seeds)."""
+    label, sep, inner = spec.partition("=")
+    if sep and not Path(spec).expanduser().exists():
+        if not label or policy_label(label) != label:
+            raise EvalConfigError(f"policy {spec!r}: label {label!r} must be letters, digits, "
+                                  f"'-', '_' or '.'")
+        return dataclasses.replace(load_policy(inner, task, device), label=label)
     if spec in POLICY_NAMES:
         return LoadedPolicy(make_policy(spec, task).to(device), spec)
     if Path(spec).expanduser().exists():

@@ -45,6 +45,17 @@ def test_policy_from_a_module_path_is_accepted():
     assert isinstance(policy.module, GreedyPolicy) and policy.label == "GreedyPolicy"
 
 
+def test_a_labelled_policy_keeps_its_label_and_a_bad_label_is_named():
+    cfg = eval_config("policies=['tight=apf_tight',apf_tight]")
+    loaded = [load_policy(spec, TaskConfig()) for spec in cfg.policies]
+    assert [p.label for p in loaded] == ["tight", "apf_tight"]
+    assert type(loaded[0].module) is type(loaded[1].module)
+    with pytest.raises(EvalConfigError, match="a b"):
+        load_policy("a b=apf_tight", TaskConfig())
+    with pytest.raises(EvalConfigError, match="no_such"):
+        load_policy("tight=no_such", TaskConfig())
+
+
 def test_evaluation_writes_metrics_report_figures_and_trajectories(tmp_path):
     cfg = eval_config("policies=[greedy,apf_spread]", "n_obstacles=[5,7]", "episodes=6",
                       "batch_size=4", "scene_obstacles=5")
