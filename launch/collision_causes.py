@@ -15,7 +15,12 @@ import json
 import torch
 
 from flock_torchrl.evaluate import EvalConfig, evaluation_env, layout_seed, load_policy
-from flock_torchrl.metrics import collision_causes, json_ready, per_episode_metrics, summarize
+from flock_torchrl.metrics import (
+    collision_causes,
+    json_ready,
+    per_episode_metrics,
+    summarize,
+)
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
 

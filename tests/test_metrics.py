@@ -7,9 +7,15 @@ from tensordict import TensorDict
 
 from flock_torchrl.dynamics import ARRIVED, COLLIDED, FLYING
 from flock_torchrl.envs import FlockingEnv
-from flock_torchrl.metrics import (METRIC_NAMES, aggregate, collision_causes, evaluate_metrics,
-                                   per_episode_metrics,
-                                   student_t_quantile, summarize)
+from flock_torchrl.metrics import (
+    METRIC_NAMES,
+    aggregate,
+    collision_causes,
+    evaluate_metrics,
+    per_episode_metrics,
+    student_t_quantile,
+    summarize,
+)
 from flock_torchrl.task import TaskConfig
 
 STATE_KEYS = (("agents", "pos"), ("agents", "vel"), ("agents", "status"),
