@@ -89,7 +89,13 @@ def test_each_uav_is_its_own_mavlink_system_with_heartbeat_and_20hz_position(scr
         sim_s = scripted_flight["summary"]["sim_s"]
         assert abs(len(positions) - 20 * sim_s) <= 3
         stamps = [m.time_boot_ms for _, m in positions]
-        assert stamps == sorted(stamps) and np.allclose(np.diff(stamps), 50, atol=1)
+        gaps = np.diff(stamps)
+        assert stamps == sorted(stamps) and (gaps >= 49).all()
+        # a stamp runs 50 ms per step plus the pauses of a fleet that fell behind (under load)
+        paused_ms = 1000 * scripted_flight["summary"]["paused_s"]
+        assert (gaps - 50).clip(min=0).sum() <= paused_ms + len(gaps)
+        if paused_ms == 0:
+            assert np.allclose(gaps, 50, atol=1)
 
 
 def test_uav_follows_velocity_setpoints(scripted_flight):
