@@ -61,7 +61,7 @@ def over_seeds(results: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]
             continue
         out[f"{name} ({len(labels)} seeds)"] = {
             m: {metric: summarize(torch.tensor([_mean_or_nan(results[label][m].get(metric))
-                                                for label in labels]))
+                                                for label in labels], dtype=torch.float64))
                 for metric in METRIC_NAMES}
             for m in results[labels[0]]}
     return out

@@ -78,3 +78,40 @@ def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
         f3, uav, obstacle = (row[k]["mean"] for k in
                              ("F3_collision_rate", "F3_with_uav", "F3_with_obstacle"))
         assert f3 > 0 and uav + obstacle >= f3 - 1e-9 and max(uav, obstacle) <= f3
+
+
+def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
+    """Two flock-eval runs of one protocol merge into one over-seeds summary; a baseline in both
+    must agree, and a run of another protocol is refused."""
+    import json
+    from pathlib import Path
+
+    from flock_torchrl.evaluate import EvalConfig, evaluate
+
+    def run(name, policies, episodes=20):
+        cfg = EvalConfig(policies=policies, n_obstacles=[6], episodes=episodes,
+                         batch_size=episodes, save_trajectories=False)
+        evaluate(cfg, tmp_path / name)
+        return tmp_path / name / "metrics.json"
+
+    first = run("first", ["ctl_seed0=apf_tight", "ctl_seed1=apf_spread", "apf_tight"])
+    second = run("second", ["ctl_seed2=olfati_saber", "apf_tight"])
+    script = Path(__file__).resolve().parents[1] / "launch" / "merge_seed_reports.py"
+    out = tmp_path / "merged.json"
+    result = subprocess.run([sys.executable, str(script), str(out), str(first), str(second)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    merged = json.loads(out.read_text())
+    per_seed = [json.loads(path.read_text())["metrics"] for path in (first, second)]
+    f1 = [per_seed[0]["ctl_seed0"]["6"]["F1_arrival_rate"]["mean"],
+          per_seed[0]["ctl_seed1"]["6"]["F1_arrival_rate"]["mean"],
+          per_seed[1]["ctl_seed2"]["6"]["F1_arrival_rate"]["mean"]]
+    summary = merged["over_seeds"]["ctl (3 seeds)"]["6"]["F1_arrival_rate"]
+    assert summary["n"] == 3 and abs(summary["mean"] - sum(f1) / 3) < 1e-12
+    assert "ctl (3 seeds)" in result.stdout
+
+    other = run("other", ["ctl_seed3=apf_tight"], episodes=10)
+    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(first),
+                              str(other)], capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and "protocol" in refused.stderr
+    assert not (tmp_path / "no.json").exists()
