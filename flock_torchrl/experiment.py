@@ -82,7 +82,8 @@ class Experiment:
                                        self.device)
         self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,
                          "last_eval_frames": 0, "last_checkpoint_frames": 0}
-        self.logger = RunLogger(self.run_dir / "logs", cfg.logger, cfg.to_dict())
+        self.logger = RunLogger(self.run_dir / "logs", cfg.logger,
+                                None if cfg.resume else cfg.to_dict())
         self.running_return = torch.zeros(self.workers * cfg.env.num_envs, device=self.device)
         self._stop_signal: str | None = None
 

@@ -11,9 +11,10 @@ from flock_torchrl.config import LoggerConfig
 
 
 class RunLogger:
-    """Fans scalars out to every configured torchrl logger; `step` is the frame count."""
+    """Fans scalars out to every configured torchrl logger; `step` is the frame count.
+    `hparams` are logged once, when a run starts (None when it resumes)."""
 
-    def __init__(self, log_dir: Path, cfg: LoggerConfig, hparams: dict[str, Any]):
+    def __init__(self, log_dir: Path, cfg: LoggerConfig, hparams: dict[str, Any] | None):
         log_dir.mkdir(parents=True, exist_ok=True)
         self.loggers = {}
         for backend in cfg.backends:
@@ -24,7 +25,7 @@ class RunLogger:
                 kwargs["mlflow_kwargs"] = {"experiment_name": cfg.project}
             self.loggers[backend] = get_logger(backend, logger_name=str(log_dir),
                                                experiment_name="train", **kwargs)
-        for logger in self.loggers.values():
+        for logger in self.loggers.values() if hparams is not None else ():
             try:
                 logger.log_hparams(_flatten(hparams))
             except (NotImplementedError, TypeError):

@@ -310,6 +310,9 @@ def test_resume_from_the_command_line_continues_the_run(tmp_path):
     assert stats["frames"] == 1024
     assert find_checkpoint(tmp_path / "run").name == "checkpoint-000000001024"
     assert not Path(tmp_path / "ignored").exists()
+    texts = sorted((tmp_path / "run" / "logs" / "train" / "texts").iterdir())
+    assert [t.name for t in texts] == ["hparams0.txt"]  # logged when the run started, not again
+    assert "resume: None" in texts[0].read_text()
 
 
 def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
