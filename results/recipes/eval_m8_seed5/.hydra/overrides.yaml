@@ -1,0 +1,2 @@
+- policies=['bcddpg_seed5=results/recipes/bcddpg_avg_m8_seed5_best.pt','ddpg_seed5=results/recipes/ddpg_avg_m8_seed5_best.pt','bcddpg_linear_seed4=results/recipes/bcddpg_lin_m8_seed4_best.pt',apf_tight]
+- save_trajectories=false
