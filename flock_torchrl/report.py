@@ -174,11 +174,11 @@ def plot_learning_curves(runs: dict[str, Path | tuple[Path, str]], path: Path,
             continue
         seconds = dict(read_scalar(run_dir, "train_seconds"))
         frames, values = zip(*curve)
-        colour = f"C{index}"
-        by_frames.plot(frames, values, marker=".", color=colour, label=label)
+        style = {"color": f"C{index % 10}", "linestyle": ("-", "--", ":")[index // 10 % 3]}
+        by_frames.plot(frames, values, marker=".", label=label, **style)
         timed = [(seconds[f] / 60, v) for f, v in curve if f in seconds]
         if timed:
-            by_time.plot(*zip(*timed), marker=".", color=colour, label=label)
+            by_time.plot(*zip(*timed), marker=".", label=label, **style)
     by_frames.set_xlabel("frames")
     by_time.set_xlabel("training time (min)")
     for ax in (by_frames, by_time):
