@@ -1,0 +1,2 @@
+- policies=['bcddpg_linear_seed0=results/recipes/bcddpg_lin_m8_seed0_best.pt','bcddpg_linear_seed1=results/recipes/bcddpg_lin_m8_seed1_best.pt','bcddpg_linear_seed2=results/recipes/bcddpg_lin_m8_seed2_best.pt','bcddpg_linear_seed3=results/recipes/bcddpg_lin_m8_seed3_best.pt',apf_tight]
+- save_trajectories=false
