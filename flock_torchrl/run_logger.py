@@ -25,7 +25,9 @@ class RunLogger:
                 kwargs["mlflow_kwargs"] = {"experiment_name": cfg.project}
             self.loggers[backend] = get_logger(backend, logger_name=str(log_dir),
                                                experiment_name="train", **kwargs)
-        for logger in self.loggers.values() if hparams is not None else ():
+        if hparams is None:
+            return
+        for logger in self.loggers.values():
             try:
                 logger.log_hparams(_flatten(hparams))
             except (NotImplementedError, TypeError):

@@ -357,7 +357,8 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                     for a in ("bcddpg", "ddpg") for s in (0, 1, 2, 3, 4, 5)],
                                   *[f"recipes/bcddpg_c256_m8_seed{s}_best.pt" for s in (0, 1, 2)],
                                   "recipes/bcddpg_c256lin_m8_seed0_best.pt",
-                                  *[f"recipes/bcddpg_lin_m8_seed{s}_best.pt" for s in (0, 1, 2, 3, 4)]])
+                                  *[f"recipes/bcddpg_lin_m8_seed{s}_best.pt"
+                                    for s in (0, 1, 2, 3, 4)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
