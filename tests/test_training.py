@@ -400,11 +400,17 @@ def test_training_with_two_collector_processes_runs_and_resumes(tmp_path):
     ("recipes/eval_avg_m8", "recipes/bcddpg_avg_m8_seed2_best.pt", "bcddpg_seed2", 6),
 ])
 def test_flock_eval_reproduces_the_committed_bcddpg_figure(folder, policy, label, m, tmp_path):
-    """A protocol row of a committed report from the committed actor alone."""
+    """A protocol row of a committed report from the committed actor alone. On the CPU that
+    wrote it the row is equal to 1e-6; another CPU's float kernels moved one UAV's outcome (of
+    3,000) and F7 by 2e-5 (measured on an AMD EPYC), so the bounds allow two outcomes."""
     committed = json.loads((RESULTS / folder / "metrics.json").read_text())
     expected = committed["metrics"][label][str(m)]
     cfg = EvalConfig(policies=[str(RESULTS / policy)], n_obstacles=[m],
                      episodes=committed["config"]["episodes"], scene_obstacles=m)
     got = evaluate(cfg, tmp_path)[label][str(m)]
-    for metric in ("F1_arrival_rate", "F3_collision_rate", "F7_neighbour_distance"):
-        assert got[metric]["mean"] == pytest.approx(expected[metric]["mean"], abs=1e-6), metric
+    one_uav = 1 / (cfg.episodes * cfg.n_agents)
+    for metric in ("F1_arrival_rate", "F3_collision_rate", "F4_stray_rate"):
+        assert got[metric]["mean"] == pytest.approx(expected[metric]["mean"],
+                                                    abs=2 * one_uav + 1e-9), metric
+    for metric in ("F7_neighbour_distance", "F8_normalized_velocity"):
+        assert got[metric]["mean"] == pytest.approx(expected[metric]["mean"], rel=1e-3), metric
