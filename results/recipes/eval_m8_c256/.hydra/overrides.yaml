@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256_seed3=results/recipes/bcddpg_c256_m8_seed3_best.pt','bcddpg_c256_seed4=results/recipes/bcddpg_c256_m8_seed4_best.pt',apf_tight]
+- save_trajectories=false
