@@ -356,7 +356,7 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"recipes/{a}_avg_m8_seed{s}_best.pt"
                                     for a in ("bcddpg", "ddpg") for s in (0, 1, 2, 3, 4, 5)],
                                   *[f"recipes/bcddpg_c256_m8_seed{s}_best.pt"
-                                    for s in (0, 1, 2, 3, 4)],
+                                    for s in (0, 1, 2, 3, 4, 5, 6)],
                                   "recipes/bcddpg_c256lin_m8_seed0_best.pt",
                                   *[f"recipes/bcddpg_lin_m8_seed{s}_best.pt"
                                     for s in (0, 1, 2, 3, 4)]])

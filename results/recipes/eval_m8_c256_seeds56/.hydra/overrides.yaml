@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256_seed5=results/recipes/bcddpg_c256_m8_seed5_best.pt','bcddpg_c256_seed6=results/recipes/bcddpg_c256_m8_seed6_best.pt',apf_tight]
+- save_trajectories=false
