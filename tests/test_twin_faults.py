@@ -20,7 +20,8 @@ SILENT_UAV, SILENT_AFTER_S = 2, 8.0  # fleet clock
 RESTART_AT_S = 1.5
 STALE_AFTER_S = 0.3
 
-pytestmark = pytest.mark.slow  # two flights of 10-15 s and five process starts
+pytestmark = [pytest.mark.slow,  # two flights of 10-15 s and five process starts
+              pytest.mark.realtime]  # wall-clock timing: run apart from the rest, serially (README)
 
 
 @pytest.fixture(scope="module")

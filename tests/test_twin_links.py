@@ -13,6 +13,8 @@ import pytest
 from flock_torchrl.twin.links import Impairment, LinkConfig, LinkRelays, LinksConfig
 from flock_torchrl.twin.scale import TwinConfigError
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: run apart from the rest, serially (README)
+
 HEADER = struct.Struct("<Id")  # sequence number, send time (monotonic)
 
 
