@@ -15,7 +15,7 @@ from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.harness import FlightConfig, run_flight
 
-pytestmark = pytest.mark.realtime  # wall-clock timing: run apart from the rest, serially (README)
+pytestmark = pytest.mark.realtime
 
 LAYOUT_SEED = 2  # docs/digital_twin.md: apf_spread clears obstacles by 3-7 cm; this layout
 # is one it flies on the rotorpy fleet (6/6 with exact state; over loopback F1 was 1.0 in

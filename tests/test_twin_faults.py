@@ -21,7 +21,7 @@ RESTART_AT_S = 1.5
 STALE_AFTER_S = 0.3
 
 pytestmark = [pytest.mark.slow,  # two flights of 10-15 s and five process starts
-              pytest.mark.realtime]  # wall-clock timing: run apart from the rest, serially (README)
+              pytest.mark.realtime]
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from flock_torchrl.twin.protocol import (IGNORE_VELOCITY, VELOCITY_ONLY, Encoder
 from flock_torchrl.twin.scale import TwinConfigError
 from flock_torchrl.twin.vehicle import VehicleConfig, step_response
 
-pytestmark = pytest.mark.realtime  # wall-clock timing: run apart from the rest, serially (README)
+pytestmark = pytest.mark.realtime
 
 COMMAND_UNTIL_S = 1.0  # UAV 0 gets north 1 m/s set-points until then, UAV 1 never a valid one
 

@@ -13,7 +13,7 @@ import pytest
 from flock_torchrl.twin.links import Impairment, LinkConfig, LinkRelays, LinksConfig
 from flock_torchrl.twin.scale import TwinConfigError
 
-pytestmark = pytest.mark.realtime  # wall-clock timing: run apart from the rest, serially (README)
+pytestmark = pytest.mark.realtime
 
 HEADER = struct.Struct("<Id")  # sequence number, send time (monotonic)
 

@@ -29,7 +29,7 @@ from flock_torchrl.twin.scale import TwinConfigError
 ROOT = Path(__file__).resolve().parents[1]
 BCDDPG = ROOT / "results/train_seed0/bcddpg_seed0_best.pt"
 pytestmark = [pytest.mark.skipif(not BCDDPG.exists(), reason="no trained actor in results/"),
-              pytest.mark.realtime]  # wall-clock timing: run apart from the rest, serially (README)
+              pytest.mark.realtime]
 LAYOUT_SEED = 5  # the actor brings 6/6 to the target in FlockingEnv here
 STARVED_S = 0.15  # the fleet fell this far behind real time: the twin's estimates run ahead
 

@@ -20,7 +20,7 @@ from flock_torchrl.twin.protocol import UAV_COMPONENT, Encoder, decode_datagram
 from flock_torchrl.twin.scale import TwinConfigError, TwinScale
 from flock_torchrl.twin.server import TwinConfig, TwinServer
 
-pytestmark = pytest.mark.realtime  # wall-clock timing: run apart from the rest, serially (README)
+pytestmark = pytest.mark.realtime
 
 PAUSE = (0.8, 1.6)  # UAV 1 sends no telemetry in this window (seconds of the script)
 
