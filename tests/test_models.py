@@ -112,3 +112,57 @@ def test_scales_bring_the_observation_to_order_one():
     present = td["agents", "obs_neighbours"][..., 4] > 0
     nearest = (td["agents", "obs_neighbours"][..., :2] * scales["obs_neighbours"][:2])[present]
     assert nearest.norm(dim=-1).median() > 0.2  # neighbours no longer vanish next to the target
+
+
+def _obstacle_proposal(actor, td):
+    return actor(td.clone())["agents", "a_obstacles"]
+
+
+def _per_obstacle_actor():
+    torch.manual_seed(0)
+    net = NetworkConfig(obstacle_encoder="per_obstacle")
+    return make_bcddpg_actor(observation_sizes(TaskConfig()), net, TaskConfig())
+
+
+def _with_obstacles(td, slots):
+    """`td` with its first obstacle slots set to `slots` (each [dx, dy, rho, flag]), the rest
+    absent; the actor turns the block into its heading frame itself."""
+    block = torch.zeros_like(td["agents", "obs_obstacles"]).unflatten(-1, (-1, 4))
+    if slots:
+        block[..., :len(slots), :] = torch.tensor(slots)
+    td = td.clone()
+    td["agents", "obs_obstacles"] = block.flatten(-2)
+    return td
+
+
+def test_per_obstacle_encoder_codes_an_obstacle_alike_in_every_slot():
+    td = rollout()[:, 4]
+    actor = _per_obstacle_actor()
+    near, far = [0.05, 0.02, 0.03, 1.0], [-0.1, 0.12, 0.02, 1.0]
+    absent = [0.0, 0.0, 0.0, 0.0]
+    ordered = _obstacle_proposal(actor, _with_obstacles(td, [near, far, absent]))
+    swapped = _obstacle_proposal(actor, _with_obstacles(td, [absent, far, near]))
+    assert torch.allclose(ordered, swapped, atol=1e-6)
+    flat = make_bcddpg_actor(observation_sizes(TaskConfig()), NetworkConfig(), TaskConfig())
+    assert not torch.allclose(_obstacle_proposal(flat, _with_obstacles(td, [near, far, absent])),
+                              _obstacle_proposal(flat, _with_obstacles(td, [absent, far, near])))
+
+
+def test_per_obstacle_encoder_ignores_absent_slots_and_has_gradients_without_obstacles():
+    td = rollout()[:, 4]
+    actor = _per_obstacle_actor()
+    one = [0.05, 0.02, 0.03, 1.0]
+    alone = _obstacle_proposal(actor, _with_obstacles(td, [one]))
+    junk = _obstacle_proposal(actor, _with_obstacles(td, [one, [0.3, -0.2, 0.04, 0.0]]))
+    assert torch.equal(alone, junk)
+    empty = actor(_with_obstacles(td, []))
+    assert not torch.equal(alone, empty["agents", "a_obstacles"])
+    empty["agents", "action"].sum().backward()
+    grads = [p.grad for p in actor.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_unknown_obstacle_encoder_is_named():
+    with pytest.raises(ValueError, match="obstacle_encoder='pooled'"):
+        make_bcddpg_actor(observation_sizes(TaskConfig()), NetworkConfig(obstacle_encoder="pooled"),
+                          TaskConfig())

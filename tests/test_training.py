@@ -78,6 +78,7 @@ def test_paper_preset_uses_table_one():
     ("algo.network.activation=swish", "swish"), ("env.n_agents=0", "n_agents"),
     ("algo.network.sub_actor_squash=maybe", "sub_actor_squash=.maybe"),
     ("algo.network.egocentric=2", "egocentric=2"),
+    ("algo.network.obstacle_encoder=pooled", "obstacle_encoder=.pooled"),
     ("experiment.final_eval_compare=[nope]", "nope"), ("logger.backends=[paper]", "logger"),
     ("algo._target_=flock_torchrl.task.TaskConfig", "Algorithm"),
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),

@@ -8,6 +8,7 @@ network:
   lstm_hidden: 64  # unused by the mlp actor
   coupler_widths: [128, 128]  # unused by the mlp actor
   sub_actor_squash: true  # unused by the mlp actor
+  obstacle_encoder: flat  # unused by the mlp actor
   actor_widths: [256, 256]  # hidden widths of the actor MLP
   critic_widths: [256, 256]  # Q(s_i, a_i) hidden widths
   egocentric: true  # networks see vectors in each UAV's heading frame

@@ -8,6 +8,7 @@ network:
   lstm_hidden: 64  # LSTM size of the neighbour sub-actor
   coupler_widths: [128, 128]  # hidden widths of the coupler
   sub_actor_squash: true  # tanh on each sub-actor's proposed action; false: linear proposals
+  obstacle_encoder: flat  # BCDDPG obstacle sub-actor: flat (one MLP on s_o, the paper's) | per_obstacle (one MLP per obstacle slot, max-pooled over those present)
   actor_widths: [256, 256]  # hidden widths of the mlp actor
   critic_widths: [256, 256]  # centralized Q_i(s, a) hidden widths
   egocentric: true  # own observation in the UAV's heading frame (the others' in the world frame)

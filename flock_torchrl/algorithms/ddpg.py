@@ -21,6 +21,7 @@ from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, En
                                              TrainingHyperparameters, flatten_active_agents,
                                              scale_reward)
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
+from flock_torchrl.models.bcddpg import OBSTACLE_ENCODERS
 from flock_torchrl.models.mlp import activation_class
 
 ACTOR_KINDS = ("bcddpg", "mlp")
@@ -77,6 +78,9 @@ def validate_actor(actor: str, network: NetworkConfig) -> None:
         raise AlgorithmConfigError(f"algo.network.{error}") from error
     if network.lstm_hidden < 1:
         raise AlgorithmConfigError(f"algo.network.lstm_hidden={network.lstm_hidden} must be >= 1")
+    if network.obstacle_encoder not in OBSTACLE_ENCODERS:
+        raise AlgorithmConfigError(f"algo.network.obstacle_encoder={network.obstacle_encoder!r} "
+                                   f"is not one of {OBSTACLE_ENCODERS}")
     for name in ("egocentric", "sub_actor_squash"):
         if not isinstance(getattr(network, name), bool):
             raise AlgorithmConfigError(

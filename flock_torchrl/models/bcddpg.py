@@ -14,14 +14,17 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torchrl.modules import LSTMModule
 from torchrl.modules.tensordict_module.rnn import set_recurrent_mode
 
+from flock_torchrl.dynamics import OBSTACLE_SLOT_SIZE
 from flock_torchrl.models.egocentric import EgocentricObservation
-from flock_torchrl.models.mlp import ConcatMLP, make_mlp
+from flock_torchrl.models.mlp import ConcatMLP, SlotPoolMLP, make_mlp
 from flock_torchrl.models.scaling import observation_scales
 from flock_torchrl.task import TaskConfig
 
 ACTION = ("agents", "action")
 ACTION_PREACTIVATION = ("agents", "action_preactivation")
 STATE_ACTION_VALUE = ("agents", "state_action_value")
+OBSTACLE_ENCODERS = ("flat", "per_obstacle")
+OBSTACLE_FLAG = 3  # presence flag's position in an obstacle slot
 
 
 @dataclass
@@ -33,6 +36,7 @@ class NetworkConfig:
     lstm_hidden: int = 64  # BCDDPG neighbour LSTM size
     coupler_widths: list[int] = field(default_factory=lambda: [128, 128])  # BCDDPG coupler
     sub_actor_squash: bool = True  # tanh on each BCDDPG sub-actor's proposal; false: linear
+    obstacle_encoder: str = "flat"  # BCDDPG obstacle sub-actor: flat MLP | per_obstacle (shared, pooled)
     actor_widths: list[int] = field(default_factory=lambda: [256, 256])  # plain DDPG actor
     critic_widths: list[int] = field(default_factory=lambda: [256, 256])
     egocentric: bool = True  # feed vectors in each UAV's heading frame (models/egocentric.py)
@@ -108,9 +112,7 @@ def make_bcddpg_actor(sizes: dict[str, int], net: NetworkConfig, task: TaskConfi
                          in_keys=[keys["obs_target"]], out_keys=[a_f]),
         *_neighbour_sub_actor(sizes, net, keys["neighbour_history"], encoded, a_c, action_dim,
                               scale["obs_neighbours"]),
-        TensorDictModule(ConcatMLP(sizes["obs_obstacles"], action_dim, net.sub_actor_widths,
-                                   net.activation, squash=net.sub_actor_squash,
-                                   input_scale=scale["obs_obstacles"]),
+        TensorDictModule(_obstacle_sub_actor(sizes, net, action_dim, scale["obs_obstacles"]),
                          in_keys=[keys["obs_obstacles"]], out_keys=[a_o]),
         TensorDictModule(ConcatMLP(3 * action_dim + sizes["observation"], action_dim,
                                    net.coupler_widths, net.activation,
@@ -132,6 +134,19 @@ def _neighbour_sub_actor(sizes, net, history_key, encoded, out_key, action_dim, 
             TensorDictModule(make_mlp(net.lstm_hidden, action_dim, net.sub_actor_widths,
                                       net.activation, squash=net.sub_actor_squash),
                              in_keys=[encoded], out_keys=[out_key])]
+
+
+def _obstacle_sub_actor(sizes, net, action_dim, scale) -> torch.nn.Module:
+    """s_o -> a_o: one MLP on the whole block (the paper's), or one per obstacle, pooled."""
+    if net.obstacle_encoder == "per_obstacle":
+        return SlotPoolMLP(OBSTACLE_SLOT_SIZE, sizes["obs_obstacles"] // OBSTACLE_SLOT_SIZE,
+                           action_dim, net.sub_actor_widths, net.activation, OBSTACLE_FLAG,
+                           squash=net.sub_actor_squash, input_scale=scale)
+    if net.obstacle_encoder != "flat":
+        raise ValueError(f"obstacle_encoder={net.obstacle_encoder!r} is not one of "
+                         f"{OBSTACLE_ENCODERS}")
+    return ConcatMLP(sizes["obs_obstacles"], action_dim, net.sub_actor_widths, net.activation,
+                     squash=net.sub_actor_squash, input_scale=scale)
 
 
 class _NoNeighbours(torch.nn.Module):

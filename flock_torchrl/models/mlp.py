@@ -55,3 +55,42 @@ class ConcatMLP(nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         return self.mlp(torch.cat(inputs, dim=-1) * self.input_scale)
+
+
+class SlotPoolMLP(nn.Module):
+    """One MLP shared by every slot of a block `[..., S * slot_size]`, its codes max-pooled over
+    the slots whose presence flag (feature `flag_index` of the slot) is set, then a head MLP.
+
+    The code of an obstacle does not depend on the slot it fills, so what is learnt from the
+    nearest obstacle serves the second and third; no slot present gives a zero code.
+    `widths[0]` is the code size (the encoder: slot -> widths[0] -> widths[0]); the head has
+    hidden `widths[1:]`.
+    """
+
+    def __init__(self, slot_size: int, n_slots: int, out_features: int, widths: Sequence[int],
+                 activation: str, flag_index: int, squash: bool = False,
+                 input_scale: torch.Tensor | None = None):
+        super().__init__()
+        if not widths:
+            raise ValueError("SlotPoolMLP needs at least one width (the code size)")
+        if not 0 <= flag_index < slot_size:
+            raise ValueError(f"flag_index={flag_index} is outside a slot of {slot_size} features")
+        code = widths[0]
+        self.slot_size, self.n_slots, self.flag_index = slot_size, n_slots, flag_index
+        self.encoder = MLP(in_features=slot_size, out_features=code, num_cells=[code],
+                           activation_class=activation_class(activation),
+                           activate_last_layer=True)
+        self.head = make_mlp(code, out_features, widths[1:], activation, squash)
+        in_features = slot_size * n_slots
+        scale = torch.ones(in_features) if input_scale is None else input_scale.float()
+        if scale.shape != (in_features,):
+            raise ValueError(f"input_scale has shape {tuple(scale.shape)}, expected "
+                             f"({in_features},)")
+        self.register_buffer("input_scale", scale)
+
+    def forward(self, block: torch.Tensor) -> torch.Tensor:
+        slots = (block * self.input_scale).unflatten(-1, (self.n_slots, self.slot_size))
+        present = slots[..., self.flag_index:self.flag_index + 1] > 0.5
+        codes = self.encoder(slots).masked_fill(~present, float("-inf"))
+        pooled = torch.where(present.any(-2), codes.amax(-2), torch.zeros_like(codes[..., 0, :]))
+        return self.head(pooled)
