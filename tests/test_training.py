@@ -360,7 +360,8 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                     for s in (0, 1, 2, 3, 4, 5, 6)],
                                   "recipes/bcddpg_c256lin_m8_seed0_best.pt",
                                   *[f"recipes/bcddpg_lin_m8_seed{s}_best.pt"
-                                    for s in (0, 1, 2, 3, 4)]])
+                                    for s in (0, 1, 2, 3, 4)],
+                                  *[f"recipes/bcddpg_perobs_m6_seed{s}_best.pt" for s in (0, 1)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
