@@ -1,0 +1,2 @@
+- policies=['bcddpg_seed2=results/recipes/bcddpg_avg_m6_seed2_best.pt','ddpg_seed0=results/recipes/ddpg_avg_m6_seed0_best.pt','ddpg_seed1=results/recipes/ddpg_avg_m6_seed1_best.pt',apf_tight]
+- save_trajectories=false
