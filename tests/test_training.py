@@ -361,7 +361,9 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   "recipes/bcddpg_c256lin_m8_seed0_best.pt",
                                   *[f"recipes/bcddpg_lin_m8_seed{s}_best.pt"
                                     for s in (0, 1, 2, 3, 4)],
-                                  *[f"recipes/bcddpg_perobs_m6_seed{s}_best.pt" for s in (0, 1)]])
+                                  *[f"recipes/bcddpg_perobs_m6_seed{s}_best.pt" for s in (0, 1)],
+                                  *[f"recipes/{a}_avg_m6_seed{s}_best.pt"
+                                    for a in ("bcddpg", "ddpg") for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
