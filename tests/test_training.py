@@ -364,7 +364,7 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"recipes/bcddpg_perobs_m6_seed{s}_best.pt" for s in (0, 1)],
                                   *[f"recipes/{a}_avg_m6_seed{s}_best.pt"
                                     for a in ("bcddpg", "ddpg") for s in (0, 1, 2)],
-                                  "recipes/bcddpg_c256_m6_seed0_best.pt"])
+                                  *[f"recipes/bcddpg_c256_m6_seed{s}_best.pt" for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)

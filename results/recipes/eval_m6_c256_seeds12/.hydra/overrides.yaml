@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256_seed1=results/recipes/bcddpg_c256_m6_seed1_best.pt','bcddpg_c256_seed2=results/recipes/bcddpg_c256_m6_seed2_best.pt',apf_tight]
+- save_trajectories=false
