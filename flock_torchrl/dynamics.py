@@ -17,6 +17,7 @@ FLYING, ARRIVED, COLLIDED = 0, 1, 2
 TARGET_BLOCK_SIZE = 10  # G - u (2), v (2), (cos psi, sin psi) (2), four wall distances (4)
 NEIGHBOUR_SLOT_SIZE = 5  # u_j - u_i (2), v_j (2), presence flag (1)
 OBSTACLE_SLOT_SIZE = 4  # o_m - u_i (2), rho_m (1), presence flag (1)
+OBSTACLE_FLAG = 3  # the presence flag's position in an obstacle slot
 
 
 def heading_mode_velocity(action: torch.Tensor, heading: torch.Tensor, v_min: float,

@@ -15,10 +15,9 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from flock_torchrl.checkpoint import load_trained_policy
-from flock_torchrl.dynamics import FLYING, OBSTACLE_SLOT_SIZE
+from flock_torchrl.dynamics import FLYING, OBSTACLE_FLAG, OBSTACLE_SLOT_SIZE
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.evaluate import EvalConfig, layout_seed
-from flock_torchrl.models.bcddpg import OBSTACLE_FLAG
 from flock_torchrl.rollout import layouts_td
 
 

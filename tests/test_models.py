@@ -4,7 +4,7 @@ import pytest
 import torch
 from torchrl.modules import LSTMModule
 
-from flock_torchrl.dynamics import observation_sizes
+from flock_torchrl.dynamics import OBSTACLE_SLOT_SIZE, observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
 from flock_torchrl.models.egocentric import EgocentricObservation, rotate_into_heading
@@ -127,7 +127,7 @@ def _per_obstacle_actor():
 def _with_obstacles(td, slots):
     """`td` with its first obstacle slots set to `slots` (each [dx, dy, rho, flag]), the rest
     absent; the actor turns the block into its heading frame itself."""
-    block = torch.zeros_like(td["agents", "obs_obstacles"]).unflatten(-1, (-1, 4))
+    block = torch.zeros_like(td["agents", "obs_obstacles"]).unflatten(-1, (-1, OBSTACLE_SLOT_SIZE))
     if slots:
         block[..., :len(slots), :] = torch.tensor(slots)
     td = td.clone()

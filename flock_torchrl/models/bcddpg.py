@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torchrl.modules import LSTMModule
 from torchrl.modules.tensordict_module.rnn import set_recurrent_mode
 
-from flock_torchrl.dynamics import OBSTACLE_SLOT_SIZE
+from flock_torchrl.dynamics import OBSTACLE_FLAG, OBSTACLE_SLOT_SIZE
 from flock_torchrl.models.egocentric import EgocentricObservation
 from flock_torchrl.models.mlp import ConcatMLP, SlotPoolMLP, make_mlp
 from flock_torchrl.models.scaling import observation_scales
@@ -24,7 +24,6 @@ ACTION = ("agents", "action")
 ACTION_PREACTIVATION = ("agents", "action_preactivation")
 STATE_ACTION_VALUE = ("agents", "state_action_value")
 OBSTACLE_ENCODERS = ("flat", "per_obstacle")
-OBSTACLE_FLAG = 3  # presence flag's position in an obstacle slot
 
 
 @dataclass

@@ -36,6 +36,14 @@ def make_mlp(in_features: int, out_features: int, widths: Sequence[int], activat
     return nn.Sequential(mlp, nn.Tanh()) if squash else mlp
 
 
+def _input_scale(input_scale: torch.Tensor | None, in_features: int) -> torch.Tensor:
+    """`input_scale` as a float `[in_features]` multiplier (ones when None)."""
+    scale = torch.ones(in_features) if input_scale is None else input_scale.float()
+    if scale.shape != (in_features,):
+        raise ValueError(f"input_scale has shape {tuple(scale.shape)}, expected ({in_features},)")
+    return scale
+
+
 class ConcatMLP(nn.Module):
     """An MLP on the concatenation of its inputs along the feature dimension.
 
@@ -47,11 +55,7 @@ class ConcatMLP(nn.Module):
                  final_init: float | None = None):
         super().__init__()
         self.mlp = make_mlp(in_features, out_features, widths, activation, squash, final_init)
-        scale = torch.ones(in_features) if input_scale is None else input_scale.float()
-        if scale.shape != (in_features,):
-            raise ValueError(f"input_scale has shape {tuple(scale.shape)}, expected "
-                             f"({in_features},)")
-        self.register_buffer("input_scale", scale)
+        self.register_buffer("input_scale", _input_scale(input_scale, in_features))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         return self.mlp(torch.cat(inputs, dim=-1) * self.input_scale)
@@ -81,12 +85,7 @@ class SlotPoolMLP(nn.Module):
                            activation_class=activation_class(activation),
                            activate_last_layer=True)
         self.head = make_mlp(code, out_features, widths[1:], activation, squash)
-        in_features = slot_size * n_slots
-        scale = torch.ones(in_features) if input_scale is None else input_scale.float()
-        if scale.shape != (in_features,):
-            raise ValueError(f"input_scale has shape {tuple(scale.shape)}, expected "
-                             f"({in_features},)")
-        self.register_buffer("input_scale", scale)
+        self.register_buffer("input_scale", _input_scale(input_scale, slot_size * n_slots))
 
     def forward(self, block: torch.Tensor) -> torch.Tensor:
         slots = (block * self.input_scale).unflatten(-1, (self.n_slots, self.slot_size))
