@@ -171,6 +171,7 @@ class TrainedPolicy:
     history_length: int
     frames: int
     config: TrainConfig
+    neighbour_history: str = "frames"  # the window's kind (envs/history.py)
 
 
 def build_algorithm(cfg: TrainConfig, device: str | torch.device = "cpu"):
@@ -210,7 +211,8 @@ def load_trained_policy(path: str | Path, device: str | torch.device = "cpu") ->
     cfg = train_config_from_hydra(config)
     actor = build_actor(cfg, device)
     actor.load_state_dict(actor_state)
-    return TrainedPolicy(actor.eval(), cfg.algo_name, cfg.env.history_length, frames, cfg)
+    return TrainedPolicy(actor.eval(), cfg.algo_name, cfg.env.history_length, frames, cfg,
+                         cfg.env.neighbour_history)
 
 
 def save_policy(experiment: "Experiment", path: Path) -> None:

@@ -30,6 +30,7 @@ class EnvConfig:
     n_obstacles: int = 6
     num_envs: int = 64  # B, episodes collected at once
     history_length: int = 4  # steps of s_c in ("agents", "neighbour_history")
+    neighbour_history: str = "frames"  # frames (each step's nearest) | tracks (envs/history.py)
     crash_on_collision: bool = False  # training option; evaluation always crashes
     crash_on_after_frames: int | None = None  # curriculum: crashes switch on from this frame
     task: dict[str, Any] = field(default_factory=dict)  # other TaskConfig fields
@@ -207,10 +208,14 @@ class TrainConfig:
 
     def _validate_env_kind(self) -> None:
         from flock_torchrl.envs.factory import KINDS
+        from flock_torchrl.envs.history import HISTORY_KINDS
 
         env = self.env
         if env.kind not in KINDS:
             raise TrainConfigError(f"env.kind={env.kind!r} is not one of {list(KINDS)}")
+        if env.neighbour_history not in HISTORY_KINDS:
+            raise TrainConfigError(f"env.neighbour_history={env.neighbour_history!r} is not one "
+                                   f"of {list(HISTORY_KINDS)}")
         if env.kind == "vmas":
             if not env.scenario:
                 raise TrainConfigError("env.kind=vmas needs env.scenario (e.g. navigation)")

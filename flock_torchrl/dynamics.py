@@ -163,6 +163,13 @@ def _write_neighbour_block(out: torch.Tensor, pos: torch.Tensor, vel: torch.Tens
     out.unflatten(-1, (k, NEIGHBOUR_SLOT_SIZE)).copy_(features.permute(1, 2, 3, 0))
 
 
+def neighbour_block(pos: torch.Tensor, vel: torch.Tensor, observed: Neighbours) -> torch.Tensor:
+    """s_c `[B, N, 5 K]` of the UAVs in `observed` at positions `pos` and velocities `vel`."""
+    out = pos.new_zeros((*pos.shape[:-1], NEIGHBOUR_SLOT_SIZE * observed.index.shape[-1]))
+    _write_neighbour_block(out, pos, vel, observed)
+    return out
+
+
 def _write_obstacle_block(out: torch.Tensor, pos: torch.Tensor, obstacle_pos: torch.Tensor,
                           obstacle_radius: torch.Tensor, surface_distance: torch.Tensor,
                           sensing_range: float) -> None:

@@ -83,6 +83,7 @@ class LoadedPolicy:
     module: torch.nn.Module
     label: str
     history_length: int = DEFAULT_HISTORY
+    neighbour_history: str = "frames"  # the window's kind (envs/history.py)
 
 
 def load_policy(spec: str, task: TaskConfig, device: str = "cpu") -> LoadedPolicy:
@@ -105,7 +106,7 @@ def load_policy(spec: str, task: TaskConfig, device: str = "cpu") -> LoadedPolic
         except Exception as error:
             raise EvalConfigError(f"policy {spec!r} cannot be loaded: {error}") from error
         return LoadedPolicy(trained.module, f"{trained.name}_seed{trained.config.seed}",
-                            trained.history_length)
+                            trained.history_length, trained.neighbour_history)
     if ":" in spec:
         module_name, _, attr = spec.partition(":")
         try:
@@ -138,7 +139,7 @@ def unique_labels(policies: list[LoadedPolicy]) -> dict[str, LoadedPolicy]:
 def evaluation_env(num_envs: int, task: TaskConfig, policy: LoadedPolicy, device: str):
     """FlockingEnv with the neighbour-history window the policy reads."""
     return with_neighbour_history(FlockingEnv(num_envs=num_envs, device=device, task=task),
-                                  policy.history_length)
+                                  policy.history_length, policy.neighbour_history)
 
 
 def layout_seed(cfg: EvalConfig, n_obstacles: int) -> int:

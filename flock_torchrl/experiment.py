@@ -229,7 +229,8 @@ class Experiment:
     def _flocking_metrics(self, policy) -> dict:
         env = with_neighbour_history(
             FlockingEnv(num_envs=self.cfg.experiment.eval_episodes, device=self.device,
-                        task=self.eval_task), self.cfg.env.history_length)
+                        task=self.eval_task), self.cfg.env.history_length,
+            self.cfg.env.neighbour_history)
         return evaluate_metrics(fly_episodes(env, policy, self.eval_layouts), self.eval_task)
 
     @torch.no_grad()

@@ -2,8 +2,10 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.modules import LSTMModule
 
+from flock_torchrl import dynamics as dyn
 from flock_torchrl.dynamics import OBSTACLE_SLOT_SIZE, observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
@@ -35,6 +37,60 @@ def test_history_window_holds_exactly_the_last_four_neighbour_observations():
 def test_history_is_zero_before_the_first_step():
     td = rollout()
     assert torch.equal(td[HISTORY][:, 0, :, :3], torch.zeros(2, 6, 3, 25))
+
+
+def test_tracks_follow_each_present_neighbour_back_through_the_window():
+    env = with_neighbour_history(FlockingEnv(num_envs=2, seed=0), 4, "tracks")
+    td = env.rollout(8, break_when_any_done=False)
+    window, pos, vel = td[HISTORY], td["agents", "pos"], td["agents", "vel"]
+    assert torch.equal(window[..., -1, :], td["agents", "obs_neighbours"])
+    flying = td["agents", "status"] == dyn.FLYING
+    for t in range(3, 8):
+        now = dyn.first_neighbours(
+            dyn.select_neighbours(env.task, dyn.pairwise_distance(pos[:, t]), flying[:, t]), 5)
+        for w in range(4):
+            step = t - 3 + w
+            expected = dyn.neighbour_block(pos[:, step], vel[:, step], now)
+            assert torch.allclose(window[:, t, :, w], expected, atol=1e-6), (t, w)
+    # the window changes what the actor sees, not how the episodes run
+    frames = with_neighbour_history(FlockingEnv(num_envs=2, seed=0), 4).rollout(
+        8, policy=_replay(td["agents", "action"]), break_when_any_done=False)
+    assert torch.equal(frames["agents", "obs_neighbours"], td["agents", "obs_neighbours"])
+
+
+def _replay(actions):
+    step = iter(range(actions.shape[1]))
+
+    def policy(td):
+        td.set(("agents", "action"), actions[:, next(step)])
+        return td
+    return policy
+
+
+def test_tracks_start_empty_and_a_partial_reset_clears_only_its_episode():
+    actions = torch.rand(6, 2, 6, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    windows = []
+    for partial_reset in (False, True):
+        env = with_neighbour_history(FlockingEnv(num_envs=2, seed=0), 4, "tracks")
+        td = env.reset()
+        assert torch.equal(td[HISTORY][..., :3, :], torch.zeros(2, 6, 3, 25))
+        for t in range(6):
+            td = env.step(td.set(("agents", "action"), actions[t]))["next"]
+            if partial_reset and t == 3:  # as a collector does: the reset values where flagged
+                flags = torch.tensor([[True], [False]])
+                started = env.reset(TensorDict({"_reset": flags}, [2]))
+                td = torch.where(flags, started, td.select(*started.keys(True, True)))
+        windows.append(td[HISTORY])
+    straight, restarted = windows
+    assert torch.equal(restarted[1], straight[1])
+    assert torch.equal(restarted[0, :, :1], torch.zeros(6, 1, 25))
+    assert restarted[0, :, 1:].abs().sum(-1).gt(0).all()
+    assert straight[0].abs().sum(-1).gt(0).all()
+
+
+def test_unknown_history_kind_is_named():
+    with pytest.raises(ValueError, match="neighbour_history='stack'"):
+        with_neighbour_history(FlockingEnv(num_envs=1), 4, "stack")
 
 
 def test_action_depends_on_each_of_the_last_four_steps(actor):

@@ -79,6 +79,7 @@ def test_paper_preset_uses_table_one():
     ("algo.network.sub_actor_squash=maybe", "sub_actor_squash=.maybe"),
     ("algo.network.egocentric=2", "egocentric=2"),
     ("algo.network.obstacle_encoder=pooled", "obstacle_encoder=.pooled"),
+    ("env.neighbour_history=stack", "neighbour_history=.stack"),
     ("experiment.final_eval_compare=[nope]", "nope"), ("logger.backends=[paper]", "logger"),
     ("algo._target_=flock_torchrl.task.TaskConfig", "Algorithm"),
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),
@@ -188,8 +189,9 @@ def test_averaged_policy_is_an_exponential_average_of_the_actor(tmp_path):
 
 
 @pytest.mark.parametrize("schedule", [[], ["experiment.lr_end_fraction=0.1"],
-                                      ["algo.policy_average_tau=0.05"]],
-                         ids=["constant_lr", "falling_lr", "averaged_policy"])
+                                      ["algo.policy_average_tau=0.05"],
+                                      ["env.neighbour_history=tracks"]],
+                         ids=["constant_lr", "falling_lr", "averaged_policy", "tracks"])
 def test_resume_is_exact(schedule, tmp_path):
     straight = Experiment(train_config(*schedule), tmp_path / "straight")
     straight.train()

@@ -4,6 +4,7 @@ n_agents: 6  # N
 n_obstacles: 6  # M (paper trains on 6)
 num_envs: 64  # B, episodes collected at once
 history_length: 4  # steps of neighbour observations in the window (paper: 4)
+neighbour_history: frames  # frames: each step's s_c (the paper's) | tracks: the present neighbours followed back over the window
 crash_on_collision: false  # colliding UAVs keep flying and pay the penalty; evaluation always crashes
 crash_on_after_frames: null  # curriculum: from this frame on, collisions crash (null: never)
 # any other TaskConfig field (docs/task.md). The training reward weighs progress (r1) 200

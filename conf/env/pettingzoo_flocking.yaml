@@ -5,6 +5,7 @@ n_agents: 6  # N
 n_obstacles: 6  # M
 num_envs: 8  # B, PettingZoo episodes stepped one after the other each step
 history_length: 4  # unused: the PettingZoo observation is s only (actor must be mlp)
+neighbour_history: frames  # unused, like history_length
 crash_on_collision: false  # colliding UAVs keep flying and pay the penalty
 crash_on_after_frames: null  # not available through PettingZoo
 task: {}  # any other TaskConfig field (docs/task.md)

@@ -7,6 +7,7 @@ max_steps: 100  # episode length
 scenario_kwargs: {}  # other arguments of the scenario, e.g. {shared_rew: false}
 n_obstacles: 0  # unused by VMAS scenarios
 history_length: 4  # unused: only the flocking task has a neighbour history (actor must be mlp)
+neighbour_history: frames  # unused, like history_length
 crash_on_collision: false  # unused by VMAS scenarios
 crash_on_after_frames: null  # unused by VMAS scenarios
 task: {}  # unused by VMAS scenarios

@@ -120,7 +120,8 @@ def make_training_env(env_cfg, task: TaskConfig, seed: int, device,
         from flock_torchrl.envs.history import with_neighbour_history
 
         return with_neighbour_history(FlockingEnv(num_envs=num_envs, seed=seed, device=device,
-                                                  task=task), env_cfg.history_length)
+                                                  task=task), env_cfg.history_length,
+                                      env_cfg.neighbour_history)
     if env_cfg.kind == "pettingzoo":
         return pettingzoo_env(task, num_envs, seed, device)
     if env_cfg.kind == "vmas":
