@@ -33,7 +33,7 @@ def main() -> None:
     for m in args.obstacles:
         task = trained.config.env.task_config().replace(n_obstacles=m, crash_on_collision=True)
         env = with_neighbour_history(FlockingEnv(num_envs=args.episodes, task=task),
-                                     trained.history_length)
+                                     trained.history_length, trained.neighbour_history)
         counts = torch.zeros(task.n_observed_obstacles + 1)
         layouts = layouts_td(task, args.episodes, layout_seed(EvalConfig(), m))
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

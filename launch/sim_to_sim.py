@@ -40,9 +40,10 @@ def main() -> None:
         loaded = load_policy(spec, task)
         name, policy, history = loaded.label, loaded.module, loaded.history_length
         native_env = with_neighbour_history(FlockingEnv(num_envs=args.episodes, task=task),
-                                            history)
+                                            history, loaded.neighbour_history)
         native = evaluate_metrics(fly_episodes(native_env, policy, layouts), task)
-        in_vmas = evaluate_metrics(fly_in_vmas(policy, task, layouts, history), task)
+        in_vmas = evaluate_metrics(fly_in_vmas(policy, task, layouts, history,
+                                               neighbour_history=loaded.neighbour_history), task)
         out["policies"][name] = {"flockingenv": json_ready(native), "vmas": json_ready(in_vmas)}
         print(f"{name}: F1 FlockingEnv {native['F1_arrival_rate']['mean']:.3f}, VMAS "
               f"{in_vmas['F1_arrival_rate']['mean']:.3f}; F3 {native['F3_collision_rate']['mean']:.3f}"

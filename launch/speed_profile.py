@@ -24,7 +24,7 @@ def profile(path: str, n_obstacles: int, episodes: int = 200, seed: int = 5) -> 
     task = trained.config.env.task_config().replace(n_obstacles=n_obstacles,
                                                     crash_on_collision=True)
     env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
-                                 trained.history_length)
+                                 trained.history_length, trained.neighbour_history)
     speeds = []
     hit_obstacle = torch.zeros(episodes, task.n_agents, dtype=torch.bool)
     with set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -8,6 +8,7 @@ from torchrl.modules import LSTMModule
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.dynamics import OBSTACLE_SLOT_SIZE, observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.envs.history import NeighbourWindow
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
 from flock_torchrl.models.egocentric import EgocentricObservation, rotate_into_heading
 from flock_torchrl.models.scaling import observation_scales
@@ -40,7 +41,9 @@ def test_history_is_zero_before_the_first_step():
 
 
 def test_tracks_follow_each_present_neighbour_back_through_the_window():
-    env = with_neighbour_history(FlockingEnv(num_envs=2, seed=0), 4, "tracks")
+    torch.manual_seed(0)  # random actions; no crashes, so no episode restarts in the window
+    env = with_neighbour_history(FlockingEnv(num_envs=2, seed=0, crash_on_collision=False), 4,
+                                 "tracks")
     td = env.rollout(8, break_when_any_done=False)
     window, pos, vel = td[HISTORY], td["agents", "pos"], td["agents", "vel"]
     assert torch.equal(window[..., -1, :], td["agents", "obs_neighbours"])
@@ -53,7 +56,8 @@ def test_tracks_follow_each_present_neighbour_back_through_the_window():
             expected = dyn.neighbour_block(pos[:, step], vel[:, step], now)
             assert torch.allclose(window[:, t, :, w], expected, atol=1e-6), (t, w)
     # the window changes what the actor sees, not how the episodes run
-    frames = with_neighbour_history(FlockingEnv(num_envs=2, seed=0), 4).rollout(
+    frames = with_neighbour_history(FlockingEnv(num_envs=2, seed=0, crash_on_collision=False),
+                                    4).rollout(
         8, policy=_replay(td["agents", "action"]), break_when_any_done=False)
     assert torch.equal(frames["agents", "obs_neighbours"], td["agents", "obs_neighbours"])
 
@@ -86,6 +90,23 @@ def test_tracks_start_empty_and_a_partial_reset_clears_only_its_episode():
     assert torch.equal(restarted[0, :, :1], torch.zeros(6, 1, 25))
     assert restarted[0, :, 1:].abs().sum(-1).gt(0).all()
     assert straight[0].abs().sum(-1).gt(0).all()
+
+
+@pytest.mark.parametrize("kind", ["frames", "tracks"])
+def test_window_built_outside_the_env_equals_the_envs(kind):
+    torch.manual_seed(0)
+    env = with_neighbour_history(FlockingEnv(num_envs=2, seed=3, crash_on_collision=False), 4,
+                                 kind)
+    td = env.rollout(7, break_when_any_done=False)
+    built = NeighbourWindow(kind, 4, env.task, num_envs=2)
+    for t in range(7):
+        plain = td[:, t].exclude(HISTORY)
+        assert torch.equal(built.append(plain)[HISTORY], td[:, t][HISTORY]), t
+    assert built.steps == 7
+    built.clear()
+    assert built.window is None
+    first = built.append(td[:, 5].exclude(HISTORY))[HISTORY]
+    assert torch.equal(first[..., :3, :], torch.zeros(2, 6, 3, 25))
 
 
 def test_unknown_history_kind_is_named():

@@ -172,8 +172,11 @@ def test_a_trained_bcddpg_actor_commands_every_uav_with_its_neighbour_window():
             uav.fleet_addr = sink.getsockname()
         steps = [server.control_step() for _ in range(3)]
         assert all(step["commanded"] == list(range(6)) for step in steps)
-        window = list(server.history)
-        assert len(window) == 3 and window[0].shape == (1, 6, 25)
+        window = server.history.window
+        assert server.history.steps == 3 and window.shape == (1, 6, 4, 25)
+        flags = window[..., 4::5]  # before the first step empty, then all five neighbours
+        assert torch.equal(flags[..., 0, :], torch.zeros(1, 6, 5))
+        assert torch.equal(flags[..., 1:, :], torch.ones(1, 6, 3, 5))
         sink.settimeout(1.0)
         messages, errors = decode_datagram(sink.recvfrom(4096)[0])
         assert not errors and messages[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED"

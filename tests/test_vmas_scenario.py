@@ -1,5 +1,6 @@
 """The task as a VMAS scenario: same layouts, observations and rules as FlockingEnv."""
 
+import pytest
 import torch
 import vmas
 from tensordict.nn import TensorDictModule
@@ -55,3 +56,10 @@ def test_a_turning_controller_shows_the_motion_model_gap():
                                            layouts), task)
     assert native["F1_arrival_rate"]["mean"] >= 0.9
     assert in_vmas["F5_travel_distance"]["mean"] != native["F5_travel_distance"]["mean"]
+
+
+def test_a_tracks_policy_is_refused_before_flying():
+    task = TaskConfig()
+    with pytest.raises(ValueError, match="neighbour_history='tracks'"):
+        fly_in_vmas(straight_policy(), task, layouts_td(task, 2, 0),
+                    neighbour_history="tracks")

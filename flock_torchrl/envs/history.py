@@ -12,6 +12,8 @@ step:
 
 from __future__ import annotations
 
+from collections import deque
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
@@ -115,3 +117,36 @@ class NeighbourTracks(Transform):
         agents[NEIGHBOUR_HISTORY[-1]] = Unbounded(shape=(b, n, self.length, size),
                                                   device=observation_spec.device)
         return observation_spec
+
+
+class NeighbourWindow:
+    """The window of `kind` built one step at a time outside a TorchRL env, from tensordicts
+    `[B]` such as `FlockingEnv.reset(state, set_state=True, set_motion=True)` returns (the
+    twin's mirror): `append(td)` sets `NEIGHBOUR_HISTORY` in `td`, as `with_neighbour_history`
+    would at that step; `clear()` starts a new episode. `steps` counts the appends since then,
+    `window` is the last window set."""
+
+    def __init__(self, kind: str, length: int, task: TaskConfig, num_envs: int = 1):
+        if kind not in HISTORY_KINDS:
+            raise ValueError(f"neighbour_history={kind!r} is not one of {HISTORY_KINDS}")
+        self.kind, self.length = kind, length
+        self._frames: deque[torch.Tensor] = deque(maxlen=length)
+        self._tracks = NeighbourTracks(task, num_envs, length) if kind == "tracks" else None
+        self.steps = 0
+        self.window: torch.Tensor | None = None
+
+    def clear(self) -> None:
+        self._frames.clear()
+        self.steps, self.window = 0, None
+
+    def append(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._tracks is not None:
+            tensordict = (self._tracks._call(tensordict) if self.steps
+                          else self._tracks._reset(None, tensordict))
+        else:
+            self._frames.append(tensordict.get(NEIGHBOUR_OBS))
+            pad = [torch.zeros_like(self._frames[0])] * (self.length - len(self._frames))
+            tensordict.set(NEIGHBOUR_HISTORY, torch.stack(pad + list(self._frames), dim=-2))
+        self.steps += 1
+        self.window = tensordict.get(NEIGHBOUR_HISTORY)
+        return tensordict

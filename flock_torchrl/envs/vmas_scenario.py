@@ -181,9 +181,13 @@ class FlockingScenario(BaseScenario):
 
 @torch.no_grad()
 def fly_in_vmas(policy, task: TaskConfig, layouts: TensorDict, history_length: int = 4,
-                device="cpu") -> TensorDict:
+                device="cpu", neighbour_history: str = "frames") -> TensorDict:
     """Fly `policy` (a FlockingEnv policy) in the VMAS scenario from `layouts` `[E]`, for
-    `task.max_steps` steps; returns the states `[E, T + 1]` like `rollout.fly_episodes`."""
+    `task.max_steps` steps; returns the states `[E, T + 1]` like `rollout.fly_episodes`.
+    The window is `frames` (envs/history.py); a `tracks` policy is refused."""
+    if neighbour_history != "frames":
+        raise ValueError(f"fly_in_vmas builds the frames window only; the policy reads "
+                         f"neighbour_history={neighbour_history!r}")
     import vmas
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 

@@ -6,7 +6,8 @@ tensors, so the graph traces with `torch.jit.trace` and exports to ONNX. Inputs,
 batch of them:
 
     observation        [B, 47]      s_f | s_c | s_o, as FlockingEnv's ("agents", "observation")
-    neighbour_history  [B, L, 25]   the last L s_c, oldest first (BCDDPG actors only)
+    neighbour_history  [B, L, 25]   the window of the last L steps, oldest first, of the
+                                    manifest's `neighbour_history` kind (BCDDPG actors only)
 
 and the output is the action `[B, 2]` in [-1, 1]. `export_policy` writes into `OUT_DIR`:
 `actor.ts` (TorchScript), `actor.onnx` (when onnx is installed) and `export.json` (inputs,
@@ -178,7 +179,7 @@ def real_observations(policy: TrainedPolicy, steps: int = 20, seed: int = 0,
 
     task = policy.config.env.task_config()
     env = with_neighbour_history(FlockingEnv(num_envs=num_envs, task=task),
-                                 policy.history_length)
+                                 policy.history_length, policy.neighbour_history)
     rows = {"observation": [], NEIGHBOUR_HISTORY[-1]: [], ACTION: [], "states": []}
     layouts = layouts_td(task, num_envs, seed)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -289,6 +290,7 @@ def export_policy(source: str | Path, out_dir: str | Path, onnx: bool | None = N
     manifest = {"source": str(source), "algo": policy.name, "frames": policy.frames,
                 "inputs": onboard.input_names, "input_shapes": shapes,
                 "output": ACTION, "output_shape": [1, 2], "history_length": policy.history_length,
+                "neighbour_history": policy.neighbour_history,
                 "sizes": sizes, "files": files, "task": _task_fields(policy),
                 "parity": {"rows": rows, "layout_seed": seed, "atol": atol,
                            "max_abs_diff": diffs}}

@@ -17,8 +17,9 @@ its own position and velocity from its own state, its heading from its own last 
 keeps the newest relayed state of each other UAV. Every task step it builds its observation
 as FlockingEnv's `dynamics.observation_blocks` does for it (nearest flying
 neighbours among all N UAVs, those not relayed within `neighbour_timeout_s` counted absent),
-appends s_c to its window of the last `history_length` steps (zeros before the first), runs
-the actor and turns the action into a velocity with the task's motion rule. Without a relay
+appends s_c to its window of the last `history_length` steps (zeros before the first; an
+actor trained on `tracks` windows gets its present neighbours' last `history_length` states
+instead, envs/history.py), runs the actor and turns the action into a velocity with the task's motion rule. Without a relay
 datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
 autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point,
 and the window still advances by a frame without the unheard neighbours, so that after a gap
@@ -69,6 +70,11 @@ class OnboardPilot:
         self.last_relay: float | None = None
         self.uses_history = "neighbour_history" in actor.manifest["inputs"]
         self.history: deque[torch.Tensor] = deque(maxlen=actor.manifest["history_length"])
+        # tracks (envs/history.py): the window follows the present neighbours back through the
+        # states (pos, vel, known-flying flags of all N) of the last history_length steps
+        self.window_kind = actor.manifest.get("neighbour_history", "frames")
+        self.states: deque[tuple] = deque(maxlen=actor.manifest["history_length"])
+        self._state: tuple | None = None
         self.decisions = 0
         self.uninformed_steps = 0  # steps without a decision (no recent relay)
         self.decision_s: list[float] = []  # observation + actor + motion rule, per decision
@@ -117,25 +123,29 @@ class OnboardPilot:
                 all_pos[j], all_vel[j], flying[j] = nb.pos + nb.vel * ahead, nb.vel, True
         return self.observation_of(all_pos, all_vel, flying)
 
+    def nearest_slots(self, pos: np.ndarray, flying: np.ndarray) -> list[int]:
+        """The UAVs of s_c's slots, nearest flying other first (`dynamics.nearest_flying`)."""
+        distance = np.linalg.norm(pos - pos[self.index], axis=-1)
+        distance[self.index] = np.inf
+        distance[~flying] = np.inf
+        order = np.argsort(distance, kind="stable")[:self.task.k_observed_neighbours]
+        return [int(j) for j in order if np.isfinite(distance[j])]
+
     def observation_of(self, pos: np.ndarray, vel: np.ndarray,
                        flying: np.ndarray) -> torch.Tensor:
         """FlockingEnv's observation `[1, 47]` of this UAV given every UAV's state `[N, 2]` and
         flying flags: `dynamics.observation_blocks` for one UAV, in numpy (a tenth of the
         time of the batched torch code at batch 1; tests/test_twin_onboard.py compares them)."""
         task, i = self.task, self.index
+        self._state = (pos.copy(), vel.copy(), flying.copy())
         x, y = pos[i]
         h = task.arena_half_size
         heading = self.heading
         target = [self.target_np[0] - x, self.target_np[1] - y, vel[i, 0], vel[i, 1],
                   math.cos(heading), math.sin(heading), x + h, h - x, y + h, h - y]
-        k = task.k_observed_neighbours
-        neighbours = np.zeros((k, dyn.NEIGHBOUR_SLOT_SIZE))
-        distance = np.linalg.norm(pos - pos[i], axis=-1)
-        distance[i] = np.inf
-        distance[~flying] = np.inf
-        for slot, j in enumerate(np.argsort(distance, kind="stable")[:k]):
-            if np.isfinite(distance[j]):
-                neighbours[slot] = (pos[j, 0] - x, pos[j, 1] - y, vel[j, 0], vel[j, 1], 1.0)
+        neighbours = np.zeros((task.k_observed_neighbours, dyn.NEIGHBOUR_SLOT_SIZE))
+        for slot, j in enumerate(self.nearest_slots(pos, flying)):
+            neighbours[slot] = (pos[j, 0] - x, pos[j, 1] - y, vel[j, 0], vel[j, 1], 1.0)
         obstacles = np.zeros((task.n_observed_obstacles, dyn.OBSTACLE_SLOT_SIZE))
         if len(self.obstacle_np):
             surface = np.linalg.norm(self.obstacle_np - pos[i], axis=-1) - self.radius_np
@@ -177,13 +187,31 @@ class OnboardPilot:
         return velocity[0, 0].double().numpy()
 
     def advance_window(self, obs: torch.Tensor) -> torch.Tensor:
-        """Append the neighbour block of `obs` to the window; the window `[1, H, size]`."""
+        """Append the neighbour block of `obs` (tracks: the state `observation_of` last saw)
+        to the window; the window `[1, H, size]`."""
+        if self.window_kind == "tracks":
+            return self._advance_tracks()
         sizes = self.actor.manifest["sizes"]
         s_c = obs[:, sizes["obs_target"]:sizes["obs_target"] + sizes["obs_neighbours"]]
         self.history.append(s_c)
         frames = list(self.history)
         pad = [torch.zeros_like(s_c)] * (self.history.maxlen - len(frames))
         self.window = torch.stack(pad + frames, dim=1)
+        return self.window
+
+    def _advance_tracks(self) -> torch.Tensor:
+        self.states.append(self._state)
+        i, length = self.index, self.states.maxlen
+        pos_now, _, flying_now = self._state
+        window = np.zeros((length, self.task.k_observed_neighbours, dyn.NEIGHBOUR_SLOT_SIZE))
+        slots = self.nearest_slots(pos_now, flying_now)
+        for w, (pos, vel, flying) in enumerate(self.states, start=length - len(self.states)):
+            for slot, j in enumerate(slots):
+                if flying[j]:
+                    window[w, slot] = (pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1],
+                                       vel[j, 0], vel[j, 1], 1.0)
+        self.window = torch.as_tensor(window.reshape(length, -1),
+                                      dtype=torch.float32).unsqueeze(0)
         return self.window
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:

@@ -141,7 +141,7 @@ def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
     layouts = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(cfg.layouts)])
     loaded = load_policy(variant.policy, task)
     env = with_neighbour_history(FlockingEnv(num_envs=cfg.layouts, task=task),
-                                 loaded.history_length)
+                                 loaded.history_length, loaded.neighbour_history)
     traj = fly_episodes(env, loaded.module, layouts)
     return {"velocity_lag": model_lag, "command_delay_steps": delay_steps,
             "metrics": evaluate_metrics(traj, task),

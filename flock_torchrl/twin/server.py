@@ -42,7 +42,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.envs.flocking import FlockingEnv
-from flock_torchrl.envs.history import NEIGHBOUR_HISTORY, NEIGHBOUR_OBS
+from flock_torchrl.envs.history import NeighbourWindow
 from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
@@ -208,8 +208,9 @@ class TwinServer:
                 learner.serve(self.policy.module)
             self.learner = learner
         self._flown: tuple | None = None  # the last step's (observation, action, state, commanded)
-        self.history: deque[torch.Tensor] = deque(
-            maxlen=self.policy.history_length if self.policy else 1)
+        self.history = NeighbourWindow(self.policy.neighbour_history if self.policy else "frames",
+                                       self.policy.history_length if self.policy else 1,
+                                       self.task)
         self.velocity_lag = cfg.velocity_lag
         self.calibration: dict[str, Any] | None = None
         self.mirror = self._make_mirror()
@@ -441,14 +442,9 @@ class TwinServer:
         return td
 
     def _with_history(self, obs: TensorDict) -> TensorDict:
-        """The neighbour window `[1, N, L, 5 K_obs]`, oldest first, zeros before the first step
-        (what `envs.history.with_neighbour_history` gives a trained actor)."""
-        self.history.append(obs.get(NEIGHBOUR_OBS))
-        frames = list(self.history)
-        length = self.history.maxlen
-        pad = [torch.zeros_like(frames[0])] * (length - len(frames))
-        obs.set(NEIGHBOUR_HISTORY, torch.stack(pad + frames, dim=-2))
-        return obs
+        """`obs` with the neighbour window `[1, N, L, 5 K_obs]` the policy reads (what
+        `envs.history.with_neighbour_history` gives a trained actor)."""
+        return self.history.append(obs)
 
     @torch.no_grad()
     def control_step(self) -> dict[str, Any]:
