@@ -28,6 +28,7 @@ from flock_torchrl.twin.scale import TwinConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 BCDDPG = ROOT / "results/train_seed0/bcddpg_seed0_best.pt"
+TRACKS = ROOT / "results/recipes/bcddpg_c256trk_m6_seed0_best.pt"  # env.neighbour_history=tracks
 pytestmark = [pytest.mark.skipif(not BCDDPG.exists(), reason="no trained actor in results/"),
               pytest.mark.realtime]
 LAYOUT_SEED = 5  # the actor brings 6/6 to the target in FlockingEnv here
@@ -46,12 +47,30 @@ def exported(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def exported_tracks(tmp_path_factory):
+    out = tmp_path_factory.mktemp("export_tracks")
+    export_policy(TRACKS, out, steps=2)
+    return out
+
+
 @pytest.mark.parametrize("runtime", ["onnx", "torchscript"])
 def test_pilot_observes_and_acts_as_in_flockingenv(exported, runtime):
-    policy = load_trained_policy(BCDDPG)
+    _pilots_observe_and_act_as_in_flockingenv(BCDDPG, exported, runtime)
+
+
+def test_a_pilot_of_a_tracks_actor_builds_the_tracks_window(exported_tracks):
+    assert json.loads((exported_tracks / "export.json").read_text())[
+        "neighbour_history"] == "tracks"
+    _pilots_observe_and_act_as_in_flockingenv(TRACKS, exported_tracks, "torchscript")
+
+
+def _pilots_observe_and_act_as_in_flockingenv(source, exported, runtime):
+    policy = load_trained_policy(source)
     task = policy.config.env.task_config()
     actor = load_onboard_actor(str(exported), runtime, task)
-    env = with_neighbour_history(FlockingEnv(num_envs=1, task=task), policy.history_length)
+    env = with_neighbour_history(FlockingEnv(num_envs=1, task=task), policy.history_length,
+                                 policy.neighbour_history)
     layout = layouts_td(task, 1, LAYOUT_SEED)
     compared = 0
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -66,6 +85,8 @@ def test_pilot_observes_and_acts_as_in_flockingenv(exported, runtime):
                 obs = pilot.observation_of(pos, vel, flying)
                 assert torch.allclose(obs, td["agents", "observation"][0, i:i + 1], atol=1e-6)
                 action = pilot.act(obs)  # the pilot's own window, advanced every step
+                assert torch.allclose(pilot.window, td["agents", "neighbour_history"][0, i:i + 1],
+                                      atol=1e-6)
                 assert torch.allclose(action, td["agents", "action"][0, i:i + 1], atol=1e-5)
                 compared += 1
             td = step_mdp(env.step(td), keep_other=True)
