@@ -102,6 +102,40 @@ def test_td3_updates_the_actor_every_policy_delay_critic_updates(tmp_path):
         assert changed(before_actor, actor()) == (step == 3), step
 
 
+def _saturated_neighbour_proposal(experiment, bias: float = 8.0):
+    """Push the neighbour sub-actor's pre-tanh proposal to `bias`; its last Linear layer."""
+    [module] = [m for m in experiment.algorithm._actor.modules()
+                if getattr(m, "out_keys", None) == [("agents", "a_neighbours")]]
+    last = [m for m in module.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(bias)
+    return last
+
+
+@pytest.mark.parametrize("weight", [0.0, 0.01])
+def test_proposal_penalty_pulls_a_saturated_sub_actor_off_the_tail(weight, tmp_path):
+    experiment = Experiment(train_config("algo.action_penalty_free=2.0",
+                                         f"algo.proposal_penalty={weight}"), tmp_path)
+    experiment.train(stop_after_frames=128)  # before warm-up ends: stored, not yet updated
+    last = _saturated_neighbour_proposal(experiment)
+    stats = [experiment.algorithm.update(experiment.buffer.sample()) for _ in range(20)]
+    if weight == 0:
+        assert all("proposal_preactivation_sq" not in s for s in stats)
+        return
+    # the three sub-actors' proposals: the neighbour's at 8 dominates the mean square
+    assert float(stats[0]["proposal_preactivation_sq"]) > 64 / 3
+    assert (8.0 - last.bias).min() > 0.9 * 20 * 1e-3  # Adam: about lr per update, downwards
+    assert float(stats[-1]["proposal_preactivation_sq"]) < float(
+        stats[0]["proposal_preactivation_sq"])
+
+
+def test_proposal_penalty_needs_squashed_sub_actors():
+    for overrides in (["algo=ddpg"], ["algo.network.sub_actor_squash=false"]):
+        with pytest.raises(TrainConfigError, match="proposal_penalty=0.01 needs squashed"):
+            train_config("algo.proposal_penalty=0.01", *overrides)
+
+
 # ---------------------------------------------------------------- the centralized critic
 def test_central_critic_reads_the_other_uavs_but_not_those_no_longer_flying():
     torch.manual_seed(0)

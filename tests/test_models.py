@@ -10,6 +10,7 @@ from flock_torchrl.dynamics import OBSTACLE_SLOT_SIZE, observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.history import NeighbourWindow
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
+from flock_torchrl.models.mlp import recorded_proposals
 from flock_torchrl.models.egocentric import EgocentricObservation, rotate_into_heading
 from flock_torchrl.models.scaling import observation_scales
 from flock_torchrl.task import TaskConfig
@@ -18,7 +19,9 @@ HISTORY = ("agents", "neighbour_history")
 
 
 def rollout(steps=8, seed=0):
-    env = with_neighbour_history(FlockingEnv(num_envs=2, seed=seed), 4)
+    """Random actions, seeded; no crashes, so no episode restarts within the window."""
+    torch.manual_seed(seed)
+    env = with_neighbour_history(FlockingEnv(num_envs=2, seed=seed, crash_on_collision=False), 4)
     return env.rollout(steps, break_when_any_done=False)
 
 
@@ -121,6 +124,17 @@ def test_action_depends_on_each_of_the_last_four_steps(actor):
         changed = step.clone()
         changed[HISTORY][..., slot, :] += 0.05
         assert not torch.allclose(actor(changed)["agents", "action"], base), slot
+
+
+def test_recorded_proposals_are_the_sub_actors_pre_tanh_proposals(actor):
+    step = rollout()[:, 6]
+    with recorded_proposals(actor) as proposals:
+        out = actor(step.clone())
+        recorded = proposals()
+    assert len(recorded) == 3
+    for pre, key in zip(recorded, ["a_target", "a_neighbours", "a_obstacles"]):
+        assert torch.allclose(torch.tanh(pre), out["agents", key])
+    assert proposals() == []  # nothing kept after the block
 
 
 def test_action_carries_no_state_from_earlier_calls(actor):

@@ -85,6 +85,7 @@ def test_paper_preset_uses_table_one():
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
+    ("algo.proposal_penalty=-1", "proposal_penalty"),
     ("experiment.lr_end_fraction=1.5", "lr_end_fraction"),
     ("algo.policy_average_tau=2", "policy_average_tau"),
     ("experiment.collector_workers=0", "collector_workers"),

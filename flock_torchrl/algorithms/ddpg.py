@@ -22,7 +22,7 @@ from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, En
                                              scale_reward)
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
 from flock_torchrl.models.bcddpg import OBSTACLE_ENCODERS
-from flock_torchrl.models.mlp import activation_class
+from flock_torchrl.models.mlp import activation_class, recorded_proposals
 
 ACTOR_KINDS = ("bcddpg", "mlp")
 OBS_KEYS = ["obs_target", "obs_neighbours", "obs_obstacles", "observation"]
@@ -41,6 +41,7 @@ class DDPGConfig:
     reward_scale: float = 0.1  # rewards are multiplied by this before they reach the critic
     action_penalty: float = 0.01  # weight of the pre-tanh action penalty in the actor loss
     action_penalty_free: float = 0.0  # pre-tanh magnitude the penalty spares (0: all penalized)
+    proposal_penalty: float = 0.0  # weight of the same penalty on BCDDPG's sub-actor proposals
     policy_average_tau: float = 0.0  # > 0: deploy an exponential average of the actor's weights
 
     def __post_init__(self):
@@ -61,6 +62,15 @@ class DDPGConfig:
         if self.action_penalty_free < 0:
             raise AlgorithmConfigError(
                 f"algo.action_penalty_free={self.action_penalty_free} must be >= 0")
+        if self.proposal_penalty < 0:
+            raise AlgorithmConfigError(
+                f"algo.proposal_penalty={self.proposal_penalty} must be >= 0")
+        if self.proposal_penalty > 0 and (self.actor != "bcddpg"
+                                          or not self.network.sub_actor_squash):
+            raise AlgorithmConfigError(
+                f"algo.proposal_penalty={self.proposal_penalty} needs squashed sub-actor "
+                f"proposals (algo.actor=bcddpg, algo.network.sub_actor_squash=true); this "
+                f"actor is {self.actor!r} with sub_actor_squash={self.network.sub_actor_squash}")
         if not 0 <= self.policy_average_tau <= 1:
             raise AlgorithmConfigError(
                 f"algo.policy_average_tau={self.policy_average_tau} must be in [0, 1]")
@@ -165,9 +175,9 @@ class DDPG(Algorithm):
     def update(self, sample: TensorDictBase) -> dict[str, torch.Tensor]:
         losses = self.loss(sample)
         total = losses["loss_actor"] + losses["loss_value"]
-        penalty, preactivation_sq = self._action_penalty(sample)
+        penalty, penalty_stats = self._action_penalty(sample)
         if penalty is not None:
-            total = total + self.config.action_penalty * penalty
+            total = total + penalty
         self.actor_optimizer.zero_grad(set_to_none=True)
         self.critic_optimizer.zero_grad(set_to_none=True)
         # the actor loss reads the critic through detached parameters: both backward passes
@@ -181,21 +191,35 @@ class DDPG(Algorithm):
         out = {"loss_actor": losses["loss_actor"].detach(),
                "loss_value": losses["loss_value"].detach(),
                "q_value": losses["pred_value"].mean().detach()}
-        if penalty is not None:
-            out["action_preactivation_sq"] = preactivation_sq
+        out.update(penalty_stats)
         return out
 
-    def _action_penalty(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, ...]:
-        """(mean(max(|p| - free, 0)^2), mean(p^2)) of the pre-tanh actions p, both None when
-        `action_penalty` is 0. The penalty keeps the actor off tanh's flat tails, where the
-        gradient vanishes; with `action_penalty_free` > 0 it spares |p| <= free, so it does not
-        pull actions towards the middle of their range (speed towards v_max / 2)."""
-        if self.config.action_penalty == 0:
-            return None, None
+    def _action_penalty(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, dict]:
+        """`action_penalty` x mean(max(|p| - free, 0)^2) over the pre-tanh actions p, plus
+        `proposal_penalty` x the same over the pre-tanh proposals of BCDDPG's sub-actors
+        (None when both weights are 0), and the mean squares of p (and of the proposals) to
+        log. The penalty keeps the actor off tanh's flat tails, where the gradient vanishes (a
+        sub-actor whose proposal sits there is a constant the coupler cannot move); with
+        `action_penalty_free` > 0 it spares |p| <= free, so it does not pull actions towards
+        the middle of their range (speed towards v_max / 2)."""
+        cfg = self.config
+        if cfg.action_penalty == 0 and cfg.proposal_penalty == 0:
+            return None, {}
         inputs = sample.select(*self._actor.in_keys, strict=False)
-        pre = self._actor(inputs).get(("agents", "action_preactivation"))
-        excess = (pre.abs() - self.config.action_penalty_free).clamp(min=0.0)
-        return excess.pow(2).mean(), pre.detach().pow(2).mean()
+        with recorded_proposals(self._actor) as proposals:
+            pre = self._actor(inputs).get(("agents", "action_preactivation"))
+            proposed = torch.cat([p.flatten() for p in proposals()]) if cfg.proposal_penalty \
+                else None
+
+        def tails(values: torch.Tensor) -> torch.Tensor:
+            return (values.abs() - cfg.action_penalty_free).clamp(min=0.0).pow(2).mean()
+
+        total = cfg.action_penalty * tails(pre)
+        stats = {"action_preactivation_sq": pre.detach().pow(2).mean()}
+        if proposed is not None:
+            total = total + cfg.proposal_penalty * tails(proposed)
+            stats["proposal_preactivation_sq"] = proposed.detach().pow(2).mean()
+        return total, stats
 
     def _clip(self, optimizer: torch.optim.Optimizer) -> None:
         if self.hparams.max_grad_norm is not None:

@@ -65,10 +65,10 @@ class TD3(DDPG):
             loss_actor, _ = self.loss.actor_loss(sample)
             total = total + loss_actor
             out["loss_actor"] = loss_actor.detach()
-            penalty, preactivation_sq = self._action_penalty(sample)
+            penalty, penalty_stats = self._action_penalty(sample)
             if penalty is not None:
-                total = total + self.config.action_penalty * penalty
-                out["action_preactivation_sq"] = preactivation_sq
+                total = total + penalty
+                out.update(penalty_stats)
         self.actor_optimizer.zero_grad(set_to_none=True)
         self.critic_optimizer.zero_grad(set_to_none=True)
         total.backward()

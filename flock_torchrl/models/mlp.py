@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Sequence
 
 import torch
@@ -20,6 +21,34 @@ def activation_class(name: str) -> type[nn.Module]:
     return ACTIVATIONS[name]
 
 
+class ProposalTanh(nn.Tanh):
+    """tanh that keeps its last input while `recording` (`recorded_proposals` reads it): the
+    squash of BCDDPG's sub-actor proposals, whose pre-tanh values `algo.proposal_penalty`
+    keeps off the flat tails."""
+
+    recording = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.recording:
+            self.recorded = x
+        return super().forward(x)
+
+
+@contextmanager
+def recorded_proposals(module: nn.Module):
+    """Inside, each forward pass of `module` keeps the input of each of its `ProposalTanh`s;
+    yields a function that returns those of the last pass."""
+    squashes = [m for m in module.modules() if isinstance(m, ProposalTanh)]
+    for squash in squashes:
+        squash.recording = True
+    try:
+        yield lambda: [s.recorded for s in squashes if "recorded" in s.__dict__]
+    finally:
+        for squash in squashes:
+            squash.recording = False
+            squash.__dict__.pop("recorded", None)
+
+
 def make_mlp(in_features: int, out_features: int, widths: Sequence[int], activation: str,
              squash: bool = False, final_init: float | None = None) -> nn.Module:
     """torchrl's MLP with hidden `widths`; `squash` adds a tanh on the output (actions in [-1, 1]).
@@ -33,7 +62,7 @@ def make_mlp(in_features: int, out_features: int, widths: Sequence[int], activat
         last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
         nn.init.uniform_(last.weight, -final_init, final_init)
         nn.init.uniform_(last.bias, -final_init, final_init)
-    return nn.Sequential(mlp, nn.Tanh()) if squash else mlp
+    return nn.Sequential(mlp, ProposalTanh()) if squash else mlp
 
 
 def _input_scale(input_scale: torch.Tensor | None, in_features: int) -> torch.Tensor:
