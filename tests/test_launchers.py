@@ -80,6 +80,31 @@ def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
         assert f3 > 0 and uav + obstacle >= f3 - 1e-9 and max(uav, obstacle) <= f3
 
 
+def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_path):
+    """launch/proposal_saturation.py on a committed actor whose neighbour sub-actor sits on
+    tanh's tail (results/recipes/m6_proposal_saturation.json); a DDPG actor is refused."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "proposal_saturation.py"
+    actor = root / "results/recipes/bcddpg_c256_m6_seed1_best.pt"
+    out = tmp_path / "saturation.json"
+    result = subprocess.run([sys.executable, str(script), str(actor), "--episodes", "4",
+                             "--obstacles", "6", "--out", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    row = json.loads(out.read_text())["policies"][str(actor)]["6"]
+    for component in ("speed", "steer"):
+        assert row["a_neighbours"][component]["saturated"] > 0.9
+        assert row["a_neighbours"][component]["std"] < 0.05
+        assert row["a_target"][component]["saturated"] < 0.5
+    ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
+    refused = subprocess.run([sys.executable, str(script), str(ddpg), "--episodes", "2"],
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0 and "has no sub-actors" in refused.stderr
+
+
 def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     """Two flock-eval runs of one protocol merge into one over-seeds summary; a baseline in both
     must agree, and a run of another protocol is refused."""
