@@ -3,8 +3,10 @@ obstacles) and action component (speed, steer): the share of flying UAV-steps wh
 proposal sits on tanh's tail (|a| > 0.99) and the proposal's spread (std over those UAV-steps),
 flying the actor (deterministic) on the evaluation layouts of each M. A proposal that is
 saturated on every UAV-step is a constant: the coupler gets nothing from that sub-actor.
+With `--ablate`, also F1 on those layouts with each sub-actor's proposal held at its mean: how
+much the coupler's action depends on that sub-actor.
 
-    python launch/proposal_saturation.py [--out OUT.json] [--obstacles 6 10] [--episodes 64] POLICY ...
+    python launch/proposal_saturation.py [--out OUT.json] [--obstacles 6 10] [--episodes 64] [--ablate] POLICY ...
 
 POLICY: a policy.pt, run folder or checkpoint of a BCDDPG actor. One torch thread.
 """
@@ -22,14 +24,30 @@ from flock_torchrl.checkpoint import load_trained_policy
 from flock_torchrl.dynamics import FLYING
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.evaluate import EvalConfig, layout_seed, write_json_atomic
-from flock_torchrl.rollout import layouts_td
+from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.rollout import fly_episodes, layouts_td
 
 SUB_ACTORS = ("a_target", "a_neighbours", "a_obstacles")
 COMPONENTS = ("speed", "steer")
 
 
+class HeldProposal(torch.nn.Module):
+    """`actor` (a BCDDPG `TensorDictSequential`) with sub-actor proposal `key` set to `value`."""
+
+    def __init__(self, actor, key: str, value: torch.Tensor):
+        super().__init__()
+        self.actor, self.key, self.value = actor, ("agents", key), value
+
+    def forward(self, td):
+        for module in self.actor.module:
+            td = module(td)
+            if self.key in module.out_keys:
+                td.set(self.key, self.value.expand_as(td.get(self.key)))
+        return td
+
+
 @torch.no_grad()
-def saturation(path: str, n_obstacles: int, episodes: int) -> dict:
+def saturation(path: str, n_obstacles: int, episodes: int, ablate: bool = False) -> dict:
     trained = load_trained_policy(path)
     if trained.config.algo.get("actor") != "bcddpg":
         raise SystemExit(f"{path}: actor {trained.config.algo.get('actor')!r} has no sub-actors")
@@ -37,10 +55,10 @@ def saturation(path: str, n_obstacles: int, episodes: int) -> dict:
                                                     crash_on_collision=True)
     env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
                                  trained.history_length, trained.neighbour_history)
+    layouts = layouts_td(task, episodes, layout_seed(EvalConfig(), n_obstacles))
     seen: dict[str, list[torch.Tensor]] = {key: [] for key in SUB_ACTORS}
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset(layouts_td(task, episodes, layout_seed(EvalConfig(), n_obstacles)),
-                       set_state=True)
+        td = env.reset(layouts.clone(), set_state=True)
         for _ in range(task.max_steps):
             flying = td.get(("agents", "status")) == FLYING
             if not flying.any():
@@ -56,6 +74,15 @@ def saturation(path: str, n_obstacles: int, episodes: int) -> dict:
                                                     .float().mean()), 3),
                            "std": round(float(proposals[:, c].std()), 3)}
                     for c, name in enumerate(COMPONENTS)}
+    if ablate:
+        def f1(policy) -> float:
+            return round(float(evaluate_metrics(fly_episodes(env, policy, layouts), task)
+                               ["F1_arrival_rate"]["mean"]), 3)
+
+        out["F1"] = f1(trained.module)
+        for key, chunks in seen.items():
+            held = HeldProposal(trained.module, key, torch.cat(chunks).mean(0))
+            out[key]["F1_held_at_mean"] = f1(held)
     return out
 
 
@@ -65,6 +92,7 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     parser.add_argument("--obstacles", type=int, nargs="+", default=[6, 10])
     parser.add_argument("--episodes", type=int, default=64)
+    parser.add_argument("--ablate", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
     report = {"command": "python launch/proposal_saturation.py " + " ".join(sys.argv[1:]),
@@ -74,12 +102,15 @@ def main() -> None:
     for path in args.policies:
         report["policies"][path] = {}
         for m in args.obstacles:
-            result = saturation(path, m, args.episodes)
+            result = saturation(path, m, args.episodes, args.ablate)
             report["policies"][path][str(m)] = result
             cells = "  ".join(f"{key[2:]}: " + " ".join(
-                f"{c} {r[c]['saturated']:.2f} ({r[c]['std']:.2f})" for c in COMPONENTS)
-                for key, r in result.items())
-            print(f"{path} M={m}: {cells}")
+                f"{c} {result[key][c]['saturated']:.2f} ({result[key][c]['std']:.2f})"
+                for c in COMPONENTS)
+                + (f", F1 held {result[key]['F1_held_at_mean']:.3f}" if args.ablate else "")
+                for key in SUB_ACTORS)
+            whole = f" F1 {result['F1']:.3f}" if args.ablate else ""
+            print(f"{path} M={m}:{whole}  {cells}")
     if args.out:
         write_json_atomic(Path(args.out), report)
 

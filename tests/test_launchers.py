@@ -90,8 +90,8 @@ def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_p
     script = root / "launch" / "proposal_saturation.py"
     actor = root / "results/recipes/bcddpg_c256_m6_seed1_best.pt"
     out = tmp_path / "saturation.json"
-    result = subprocess.run([sys.executable, str(script), str(actor), "--episodes", "4",
-                             "--obstacles", "6", "--out", str(out)],
+    result = subprocess.run([sys.executable, str(script), str(actor), "--episodes", "8",
+                             "--obstacles", "6", "--ablate", "--out", str(out)],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     row = json.loads(out.read_text())["policies"][str(actor)]["6"]
@@ -99,6 +99,10 @@ def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_p
         assert row["a_neighbours"][component]["saturated"] > 0.9
         assert row["a_neighbours"][component]["std"] < 0.05
         assert row["a_target"][component]["saturated"] < 0.5
+    # held at its mean, the constant proposal changes nothing; the obstacle sub-actor's does
+    assert row["F1"] > 0.5
+    assert abs(row["a_neighbours"]["F1_held_at_mean"] - row["F1"]) <= 0.05
+    assert row["a_obstacles"]["F1_held_at_mean"] < row["F1"] - 0.3
     ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
     refused = subprocess.run([sys.executable, str(script), str(ddpg), "--episodes", "2"],
                              capture_output=True, text=True, timeout=300)
