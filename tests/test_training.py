@@ -153,9 +153,10 @@ def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
     gradient = {}
     for free in (0.0, 0.05, float(pre.abs().max())):
         algorithm.config.action_penalty_free = free
-        penalty, pre_sq = algorithm._action_penalty(sample)
-        assert torch.allclose(penalty, (pre.abs() - free).clamp(min=0).pow(2).mean())
-        assert torch.allclose(pre_sq, pre.pow(2).mean())
+        penalty, stats = algorithm._action_penalty(sample)
+        weight = algorithm.config.action_penalty
+        assert torch.allclose(penalty, weight * (pre.abs() - free).clamp(min=0).pow(2).mean())
+        assert torch.allclose(stats["action_preactivation_sq"], pre.pow(2).mean())
         algorithm.actor_optimizer.zero_grad(set_to_none=True)
         penalty.backward()
         gradient[free] = sum(float(p.grad.abs().sum()) for group in
