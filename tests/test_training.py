@@ -368,13 +368,16 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"recipes/bcddpg_perobs_m6_seed{s}_best.pt" for s in (0, 1)],
                                   *[f"recipes/{a}_avg_m6_seed{s}_best.pt"
                                     for a in ("bcddpg", "ddpg") for s in (0, 1, 2)],
-                                  *[f"recipes/bcddpg_c256_m6_seed{s}_best.pt" for s in (0, 1, 2)]])
+                                  *[f"recipes/bcddpg_c256{v}_m6_seed{s}_best.pt"
+                                    for v in ("", "trk", "pp") for s in (0, 1, 2)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
+    assert trained.neighbour_history == ("tracks" if "trk" in name else "frames")
     task = trained.config.env.task_config().replace(crash_on_collision=True)
     layouts = layouts_td(task, 2, 2_000_000)
-    env = with_neighbour_history(FlockingEnv(num_envs=2, task=task), trained.history_length)
+    env = with_neighbour_history(FlockingEnv(num_envs=2, task=task), trained.history_length,
+                                 trained.neighbour_history)
     traj = fly_episodes(env, trained.module, layouts)
     assert traj.batch_size == (2, 151)
 
