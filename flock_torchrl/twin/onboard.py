@@ -19,8 +19,8 @@ as FlockingEnv's `dynamics.observation_blocks` does for it (nearest flying
 neighbours among all N UAVs, those not relayed within `neighbour_timeout_s` counted absent),
 appends s_c to its window of the last `history_length` steps (zeros before the first; an
 actor trained on `tracks` windows gets its present neighbours' last `history_length` states
-instead, envs/history.py), runs the actor and turns the action into a velocity with the task's motion rule. Without a relay
-datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
+instead, envs/history.py), runs the actor and turns the action into a velocity with the
+task's motion rule. Without a relay datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
 autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point,
 and the window still advances by a frame without the unheard neighbours, so that after a gap
 it holds the last `history_length` steps, as in training.
@@ -137,7 +137,8 @@ class OnboardPilot:
         flying flags: `dynamics.observation_blocks` for one UAV, in numpy (a tenth of the
         time of the batched torch code at batch 1; tests/test_twin_onboard.py compares them)."""
         task, i = self.task, self.index
-        self._state = (pos.copy(), vel.copy(), flying.copy())
+        if self.window_kind == "tracks":
+            self._state = (pos.copy(), vel.copy(), flying.copy())
         x, y = pos[i]
         h = task.arena_half_size
         heading = self.heading
