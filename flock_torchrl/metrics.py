@@ -254,6 +254,23 @@ def student_t_cdf(t: float, df: float) -> float:
     return 1.0 - tail if t > 0 else tail
 
 
+def welch_test(a: list[float], b: list[float]) -> dict[str, float | int]:
+    """Welch's t-test of mean(a) - mean(b) (unequal variances, Welch-Satterthwaite df): the
+    difference, t, df, the two-sided p and the one-sided p of mean(a) > mean(b)."""
+    if len(a) < 2 or len(b) < 2:
+        raise ValueError(f"welch_test needs at least two values per group, got {len(a)} and {len(b)}")
+    xa, xb = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+    va, vb = float(xa.var()) / len(a), float(xb.var()) / len(b)
+    diff = float(xa.mean() - xb.mean())
+    if va + vb == 0.0:
+        raise ValueError(f"welch_test: both groups are constant ({a}, {b}); t is undefined")
+    t = diff / math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    greater = 1.0 - student_t_cdf(t, df)
+    return {"difference": diff, "t": t, "df": df, "p_two_sided": 2.0 * min(greater, 1.0 - greater),
+            "p_greater": greater, "n_a": len(a), "n_b": len(b)}
+
+
 def student_t_quantile(p: float, df: float) -> float:
     """The t with P(T <= t) = p, for p in (0, 1), by bisection on `student_t_cdf`."""
     if not 0.0 < p < 1.0 or df <= 0:

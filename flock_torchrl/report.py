@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-from flock_torchrl.metrics import METRIC_LABELS, METRIC_NAMES, summarize  # noqa: E402
+from flock_torchrl.metrics import METRIC_LABELS, METRIC_NAMES, summarize, welch_test  # noqa: E402
 
 STATUS_MARKERS = {0: ("o", "tab:orange"), 1: ("*", "tab:green"), 2: ("x", "tab:red")}
 
@@ -50,13 +50,8 @@ SEED_LABEL = re.compile(r"^(?P<name>.+)_seed(?P<seed>\d+)$")
 def over_seeds(results: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
     """Policies evaluated under several seeds (labels `<name>_seed<k>`, at least two): per M and
     metric, the mean over seeds of the per-seed means and its 95 % Student-t interval."""
-    groups: dict[str, list[str]] = {}
-    for label in results:
-        match = SEED_LABEL.match(label)
-        if match:
-            groups.setdefault(match["name"], []).append(label)
     out = {}
-    for name, labels in groups.items():
+    for name, labels in seed_groups(results).items():
         if len(labels) < 2:
             continue
         out[f"{name} ({len(labels)} seeds)"] = {
@@ -64,6 +59,37 @@ def over_seeds(results: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]
                                                 for label in labels], dtype=torch.float64))
                 for metric in METRIC_NAMES}
             for m in results[labels[0]]}
+    return out
+
+
+def seed_groups(results: dict[str, dict[str, dict]]) -> dict[str, list[str]]:
+    """The labels `<name>_seed<k>` of `results`, grouped by name."""
+    groups: dict[str, list[str]] = {}
+    for label in results:
+        match = SEED_LABEL.match(label)
+        if match:
+            groups.setdefault(match["name"], []).append(label)
+    return groups
+
+
+def compare_seed_groups(results: dict[str, dict[str, dict]], name_a: str, name_b: str,
+                        metrics: tuple[str, ...] = METRIC_NAMES) -> dict[str, dict[str, dict]]:
+    """Per M and metric, Welch's t-test of the per-seed means of policy `name_a` against
+    `name_b` (labels `<name>_seed<k>`): the seed is the unit, each seed's mean one sample."""
+    groups = seed_groups(results)
+    for name in (name_a, name_b):
+        if len(groups.get(name, [])) < 2:
+            raise ValueError(f"compare_seed_groups: {name!r} needs at least two seeds, has "
+                             f"{groups.get(name, [])}; seed groups: {sorted(groups)}")
+    out: dict[str, dict[str, dict]] = {}
+    for m in results[groups[name_a][0]]:
+        out[m] = {}
+        for metric in metrics:
+            a = [_mean_or_nan(results[label][m].get(metric)) for label in groups[name_a]]
+            b = [_mean_or_nan(results[label][m].get(metric)) for label in groups[name_b]]
+            if any(math.isnan(v) for v in a + b) or (len(set(a)) == 1 and len(set(b)) == 1):
+                continue  # undefined, or both groups constant: no test
+            out[m][metric] = welch_test(a, b)
     return out
 
 

@@ -1,12 +1,15 @@
 """Mean and 95 % interval over seeds of the policies of several flock-eval metrics.json files.
 
-    python launch/merge_seed_reports.py OUT.json METRICS.json [METRICS.json ...]
+    python launch/merge_seed_reports.py OUT.json METRICS.json [METRICS.json ...] [--compare A B]
+
+METRICS.json: a flock-eval metrics.json, or an OUT.json of this script.
 
 The files must come from the same protocol (layout seed, episodes, N, obstacle counts, task):
 then a seed evaluated in a later run joins the seeds of an earlier one. Labels `<name>_seed<k>`
 are grouped as flock-eval groups them (`report.over_seeds`). A label in two files must have the
 same metrics in both (a baseline such as apf_tight evaluated again checks that the layouts were
-the same); otherwise it is refused.
+the same); otherwise it is refused. `--compare A B` (repeatable) adds, per M and metric, Welch's
+t-test of seed group A against seed group B, each seed's mean one sample.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import json
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.report import over_seeds
+from flock_torchrl.report import compare_seed_groups, over_seeds
 
 PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
 
@@ -24,10 +27,10 @@ PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
 def merge(paths: list[Path]) -> dict:
     """The protocol, every policy's per-M metrics and the over-seeds summary of `paths`."""
     payloads = [json.loads(path.read_text()) for path in paths]
-    protocol = {k: payloads[0]["config"].get(k) for k in PROTOCOL_KEYS}
+    protocol = _protocol(payloads[0])
     results: dict = {}
     for path, payload in zip(paths, payloads):
-        other = {k: payload["config"].get(k) for k in PROTOCOL_KEYS}
+        other = _protocol(payload)
         if other != protocol:
             raise SystemExit(f"{path}: protocol {other} differs from {paths[0]}'s {protocol}")
         for label, per_m in payload["metrics"].items():
@@ -38,21 +41,40 @@ def merge(paths: list[Path]) -> dict:
     return {"protocol": protocol, "metrics": results, "over_seeds": over_seeds(results)}
 
 
+def _protocol(payload: dict) -> dict:
+    if "protocol" in payload:  # an earlier merge
+        return payload["protocol"]
+    return {k: payload["config"].get(k) for k in PROTOCOL_KEYS}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("out", type=Path)
     parser.add_argument("metrics", type=Path, nargs="+")
+    parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"),
+                        help="Welch's t-test of seed group A against B (names without _seed<k>)")
     args = parser.parse_args()
     for path in args.metrics:
         if not path.is_file():
             parser.error(f"{path} is not a file")
     merged = merge(args.metrics)
+    try:
+        merged["comparisons"] = {f"{a} vs {b}": compare_seed_groups(merged["metrics"], a, b)
+                                 for a, b in args.compare}
+    except ValueError as error:
+        parser.error(str(error))
     merged["command"] = ("python launch/merge_seed_reports.py "
-                         + " ".join(str(p) for p in [args.out, *args.metrics]))
+                         + " ".join(str(p) for p in [args.out, *args.metrics])
+                         + "".join(f" --compare {a} {b}" for a, b in args.compare))
     write_json_atomic(args.out, merged)
     for name, per_m in merged["over_seeds"].items():
         print(name, " ".join(f"M={m}: {v['F1_arrival_rate']['mean']:.3f} ± "
                              f"{v['F1_arrival_rate']['ci95']:.3f}" for m, v in per_m.items()))
+    for name, per_m in merged["comparisons"].items():
+        print(f"F1, {name}:", " ".join(
+            f"M={m}: {v['F1_arrival_rate']['difference']:+.3f} "
+            f"(p of A > B {v['F1_arrival_rate']['p_greater']:.3f})"
+            for m, v in per_m.items() if "F1_arrival_rate" in v))
 
 
 if __name__ == "__main__":

@@ -139,6 +139,23 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     assert summary["n"] == 3 and abs(summary["mean"] - sum(f1) / 3) < 1e-12
     assert "ctl (3 seeds)" in result.stdout
 
+    # a merged file merges again, and --compare tests one seed group against another
+    base = run("base", ["base_seed0=apf_spread", "base_seed1=olfati_saber", "apf_tight"])
+    compared = tmp_path / "compared.json"
+    result = subprocess.run([sys.executable, str(script), str(compared), str(out), str(base),
+                             "--compare", "ctl", "base"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    test = json.loads(compared.read_text())["comparisons"]["ctl vs base"]["6"]["F1_arrival_rate"]
+    base_f1 = [json.loads((tmp_path / "base/metrics.json").read_text())["metrics"][label]["6"]
+               ["F1_arrival_rate"]["mean"] for label in ("base_seed0", "base_seed1")]
+    assert test["n_a"] == 3 and test["n_b"] == 2
+    assert abs(test["difference"] - (sum(f1) / 3 - sum(base_f1) / 2)) < 1e-12
+    assert "F1, ctl vs base" in result.stdout
+    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
+                              "--compare", "ctl", "apf_tight"], capture_output=True, text=True,
+                             timeout=120)
+    assert refused.returncode != 0 and "'apf_tight' needs at least two seeds" in refused.stderr
+
     other = run("other", ["ctl_seed3=apf_tight"], episodes=10)
     refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(first),
                               str(other)], capture_output=True, text=True, timeout=120)

@@ -15,6 +15,7 @@ from flock_torchrl.metrics import (
     per_episode_metrics,
     student_t_quantile,
     summarize,
+    welch_test,
 )
 from flock_torchrl.task import TaskConfig
 
@@ -202,6 +203,35 @@ def test_t_quantile_matches_closed_forms_for_one_and_two_degrees_of_freedom(p):
 
 def test_t_quantile_is_antisymmetric():
     assert student_t_quantile(0.025, 7) == pytest.approx(-student_t_quantile(0.975, 7))
+
+
+def test_welch_test_matches_the_closed_form_of_two_degrees_of_freedom():
+    # equal variances and sizes: df = 2 (n - 1) = 2, where P(T <= t) = 1/2 + t / (2 sqrt(2 + t^2))
+    result = welch_test([1.0, 3.0], [0.0, 2.0])
+    t = 1.0 / math.sqrt(2.0)
+    assert result["difference"] == pytest.approx(1.0) and result["t"] == pytest.approx(t)
+    assert result["df"] == pytest.approx(2.0)
+    assert result["p_greater"] == pytest.approx(0.5 - t / (2 * math.sqrt(2 + t * t)), rel=1e-9)
+    assert result["p_two_sided"] == pytest.approx(2 * result["p_greater"], rel=1e-9)
+    assert welch_test([0.0, 2.0], [1.0, 3.0])["p_greater"] == pytest.approx(1 - result["p_greater"])
+
+
+def test_welch_test_matches_scipy_with_unequal_variances():
+    stats = pytest.importorskip("scipy.stats")
+    a, b = [0.936, 0.936, 0.923, 0.959, 0.902], [0.962, 0.892, 0.927]
+    result = welch_test(a, b)
+    reference = stats.ttest_ind(a, b, equal_var=False)
+    assert result["t"] == pytest.approx(float(reference.statistic), rel=1e-9)
+    assert result["p_two_sided"] == pytest.approx(float(reference.pvalue), rel=1e-7)
+    greater = stats.ttest_ind(a, b, equal_var=False, alternative="greater")
+    assert result["p_greater"] == pytest.approx(float(greater.pvalue), rel=1e-7)
+
+
+def test_welch_test_refuses_too_few_values_and_constant_groups():
+    with pytest.raises(ValueError, match="at least two values per group, got 1 and 2"):
+        welch_test([0.9], [0.8, 0.7])
+    with pytest.raises(ValueError, match="both groups are constant"):
+        welch_test([0.9, 0.9], [0.8, 0.8])
 
 
 # ---------------------------------------------------------------- real environment
