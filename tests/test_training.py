@@ -41,7 +41,7 @@ def parameters(experiment):
 # ---------------------------------------------------------------- configs
 @pytest.mark.parametrize("group, options", [
     ("env", ["flocking"]), ("algo", ["bcddpg", "ddpg"]),
-    ("experiment", ["default", "quick", "paper", "m8_averaged"]),
+    ("experiment", ["default", "quick", "paper", "m8_averaged", "m6_penalty"]),
     ("logger", ["csv", "tensorboard", "wandb"]),
 ])
 def test_every_config_group_composes(group, options):
@@ -59,6 +59,17 @@ def test_m8_averaged_preset_sets_the_recipe(algo):
     assert cfg.env.n_obstacles == 8 and cfg.algo_name == algo
     assert (cfg.algo["action_penalty_free"], cfg.algo["policy_average_tau"]) == (2.0, 0.001)
     assert cfg.experiment.total_frames == 2_000_000
+
+
+def test_m6_penalty_preset_equals_the_recipe_s_overrides():
+    recipe = ["experiment=m8_averaged", "env.n_obstacles=6", "algo.network.coupler_widths=[256,256]",
+              "algo.proposal_penalty=0.01"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        preset = train_config_from_hydra(compose("config", overrides=["experiment=m6_penalty"]))
+        spelled_out = train_config_from_hydra(compose("config", overrides=recipe))
+    assert preset == spelled_out
+    assert preset.env.n_obstacles == 6 and preset.algo["proposal_penalty"] == 0.01
+    assert list(preset.algo["network"]["coupler_widths"]) == [256, 256]
 
 
 def test_paper_preset_uses_table_one():
