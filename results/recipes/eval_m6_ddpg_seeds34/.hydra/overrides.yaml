@@ -1,0 +1,2 @@
+- policies=['ddpg_seed3=results/recipes/ddpg_avg_m6_seed3_best.pt','ddpg_seed4=results/recipes/ddpg_avg_m6_seed4_best.pt',apf_tight]
+- save_trajectories=false
