@@ -1,0 +1,2 @@
+- policies=['ddpg_seed5=results/recipes/ddpg_avg_m6_seed5_best.pt',apf_tight]
+- save_trajectories=false
