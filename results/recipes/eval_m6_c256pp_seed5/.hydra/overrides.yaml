@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_seed5=results/recipes/bcddpg_c256pp_m6_seed5_best.pt',apf_tight]
+- save_trajectories=false
