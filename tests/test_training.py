@@ -379,8 +379,12 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"recipes/bcddpg_perobs_m6_seed{s}_best.pt" for s in (0, 1)],
                                   *[f"recipes/{a}_avg_m6_seed{s}_best.pt"
                                     for a in ("bcddpg", "ddpg") for s in (0, 1, 2)],
+                                  *[f"recipes/ddpg_avg_m6_seed{s}_best.pt" for s in (3, 4, 5)],
                                   *[f"recipes/bcddpg_c256{v}_m6_seed{s}_best.pt"
-                                    for v in ("", "trk", "pp") for s in (0, 1, 2)]])
+                                    for v in ("", "trk", "pp") for s in (0, 1, 2)],
+                                  *[f"recipes/bcddpg_c256pp_m6_seed{s}_best.pt" for s in (3, 4, 5)],
+                                  *[f"recipes/bcddpg_c256trkpp_m6_seed{s}_best.pt"
+                                    for s in (0, 1, 2, 3)]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
