@@ -1,6 +1,6 @@
 """Mean and 95 % interval over seeds of the policies of several flock-eval metrics.json files.
 
-    python launch/merge_seed_reports.py OUT.json METRICS.json [METRICS.json ...] [--compare A B]
+    python launch/merge_seed_reports.py OUT.json METRICS.json [...] [--compare A B] [--drop LABEL]
 
 METRICS.json: a flock-eval metrics.json, or an OUT.json of this script.
 
@@ -9,7 +9,8 @@ then a seed evaluated in a later run joins the seeds of an earlier one. Labels `
 are grouped as flock-eval groups them (`report.over_seeds`). A label in two files must have the
 same metrics in both (a baseline such as apf_tight evaluated again checks that the layouts were
 the same); otherwise it is refused. `--compare A B` (repeatable) adds, per M and metric, Welch's
-t-test of seed group A against seed group B, each seed's mean one sample.
+t-test of seed group A against seed group B, each seed's mean one sample; `--drop LABEL`
+(repeatable) leaves a policy out.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ from flock_torchrl.report import compare_seed_groups, over_seeds
 PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
 
 
-def merge(paths: list[Path]) -> dict:
-    """The protocol, every policy's per-M metrics and the over-seeds summary of `paths`."""
+def merge(paths: list[Path], drop: tuple[str, ...] = ()) -> dict:
+    """The protocol, every policy's per-M metrics and the over-seeds summary of `paths`, without
+    the labels in `drop`."""
     payloads = [json.loads(path.read_text()) for path in paths]
     protocol = _protocol(payloads[0])
     results: dict = {}
@@ -38,6 +40,10 @@ def merge(paths: list[Path]) -> dict:
                 raise SystemExit(f"{path}: policy label {label!r} is in an earlier file with "
                                  f"other metrics")
             results[label] = per_m
+    missing = [label for label in drop if label not in results]
+    if missing:
+        raise SystemExit(f"--drop {missing}: no such policy label; labels: {sorted(results)}")
+    results = {label: per_m for label, per_m in results.items() if label not in drop}
     return {"protocol": protocol, "metrics": results, "over_seeds": over_seeds(results)}
 
 
@@ -53,11 +59,13 @@ def main() -> None:
     parser.add_argument("metrics", type=Path, nargs="+")
     parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"),
                         help="Welch's t-test of seed group A against B (names without _seed<k>)")
+    parser.add_argument("--drop", action="append", default=[], metavar="LABEL",
+                        help="leave this policy label out (e.g. a failed seed reported apart)")
     args = parser.parse_args()
     for path in args.metrics:
         if not path.is_file():
             parser.error(f"{path} is not a file")
-    merged = merge(args.metrics)
+    merged = merge(args.metrics, tuple(args.drop))
     try:
         merged["comparisons"] = {f"{a} vs {b}": compare_seed_groups(merged["metrics"], a, b)
                                  for a, b in args.compare}
@@ -65,7 +73,8 @@ def main() -> None:
         parser.error(str(error))
     merged["command"] = ("python launch/merge_seed_reports.py "
                          + " ".join(str(p) for p in [args.out, *args.metrics])
-                         + "".join(f" --compare {a} {b}" for a, b in args.compare))
+                         + "".join(f" --compare {a} {b}" for a, b in args.compare)
+                         + "".join(f" --drop {label}" for label in args.drop))
     write_json_atomic(args.out, merged)
     for name, per_m in merged["over_seeds"].items():
         print(name, " ".join(f"M={m}: {v['F1_arrival_rate']['mean']:.3f} ± "

@@ -155,6 +155,16 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
                               "--compare", "ctl", "apf_tight"], capture_output=True, text=True,
                              timeout=120)
     assert refused.returncode != 0 and "'apf_tight' needs at least two seeds" in refused.stderr
+    dropped = tmp_path / "dropped.json"
+    result = subprocess.run([sys.executable, str(script), str(dropped), str(out), "--drop",
+                             "ctl_seed2"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "ctl_seed2" not in json.loads(dropped.read_text())["metrics"]
+    kept = json.loads(dropped.read_text())["over_seeds"]["ctl (2 seeds)"]["6"]["F1_arrival_rate"]
+    assert abs(kept["mean"] - (f1[0] + f1[1]) / 2) < 1e-12
+    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
+                              "--drop", "ctl_seed9"], capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and "--drop ['ctl_seed9']: no such policy label" in refused.stderr
 
     other = run("other", ["ctl_seed3=apf_tight"], episodes=10)
     refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(first),
