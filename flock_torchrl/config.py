@@ -55,6 +55,7 @@ class ExperimentConfig:
     total_frames: int = 1_000_000  # env frames (one frame: one step of one episode)
     max_wall_minutes: float | None = None  # stop earlier once this much training time passed
     stop_after_frames: int | None = None  # end this invocation here; the run stays resumable
+    stop_without_arrival_frames: int | None = None  # stop a run no training arrival reached by here
     frames_per_batch: int = 1024  # frames per collection, a multiple of env.num_envs
     updates_per_batch: int = 8  # optimizer updates after each collection
     warmup_frames: int = 4096  # frames collected before the first update
@@ -185,6 +186,9 @@ class TrainConfig:
         if exp.stop_after_frames is not None and exp.stop_after_frames < 1:
             raise TrainConfigError(f"experiment.stop_after_frames={exp.stop_after_frames!r} "
                                    f"must be >= 1 or null")
+        if exp.stop_without_arrival_frames is not None and exp.stop_without_arrival_frames < 1:
+            raise TrainConfigError(f"experiment.stop_without_arrival_frames="
+                                   f"{exp.stop_without_arrival_frames!r} must be >= 1 or null")
         if exp.max_wall_minutes is not None and exp.max_wall_minutes <= 0:
             raise TrainConfigError(f"experiment.max_wall_minutes={exp.max_wall_minutes!r} "
                                    f"must be > 0 or null")
@@ -230,12 +234,16 @@ class TrainConfig:
             if env.crash_on_after_frames is not None:
                 raise TrainConfigError(f"env.crash_on_after_frames applies to env.kind=flocking "
                                        f"only, not {env.kind!r}")
+            if self.experiment.stop_without_arrival_frames is not None:
+                raise TrainConfigError(f"experiment.stop_without_arrival_frames counts the "
+                                       f"arrivals of env.kind=flocking only, not {env.kind!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 RESUME_OVERRIDABLE = ("experiment.stop_after_frames", "experiment.max_wall_minutes",
+                      "experiment.stop_without_arrival_frames",
                       "experiment.final_eval", "experiment.select_best", "threads")
 
 

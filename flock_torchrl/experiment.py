@@ -81,7 +81,7 @@ class Experiment:
         self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
                                        self.device)
         self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,
-                         "last_eval_frames": 0, "last_checkpoint_frames": 0}
+                         "last_eval_frames": 0, "last_checkpoint_frames": 0, "train_arrivals": 0}
         self.logger = RunLogger(self.run_dir / "logs", cfg.logger,
                                 None if cfg.resume else cfg.to_dict())
         self.running_return = torch.zeros(self.workers * cfg.env.num_envs, device=self.device)
@@ -109,6 +109,7 @@ class Experiment:
                 self._apply_crash_curriculum()
                 batch = next(batches)
                 stats = self._learn_from(batch, checkpointer)
+                self._check_arrivals()
                 if counters["frames"] - counters["last_eval_frames"] >= exp.eval_every_frames:
                     stats.update(self.evaluate_now())
                 counters["train_seconds"] += time.perf_counter() - start
@@ -127,6 +128,20 @@ class Experiment:
         checkpointer.save()
         self.collector.shutdown()
         return {**last, **counters, "stopped_by": self._stop_signal}
+
+    def _check_arrivals(self) -> None:
+        """Stop like a signal (checkpoint, no final evaluation, a sweep goes on to its next
+        job) when no training episode has ended with an arrival by
+        `experiment.stop_without_arrival_frames`: the hovering failure."""
+        limit, counters = self.cfg.experiment.stop_without_arrival_frames, self.counters
+        if limit is None or not self.flocking or counters["frames"] < limit \
+                or counters["train_arrivals"] > 0:
+            return
+        self._stop_signal = "no_arrival"
+        tqdm.write(f"flock-train: no training episode ended with an arrival in "
+                   f"{counters['frames']} frames (experiment.stop_without_arrival_frames={limit}):"
+                   f" the run is not finding the target; stopped and checkpointed in "
+                   f"{self.run_dir}")
 
     def _apply_crash_curriculum(self) -> None:
         """Crashes on from `env.crash_on_after_frames` on (derived from the frame count, so a
@@ -188,6 +203,7 @@ class Experiment:
         if self.flocking and ended.any():
             final = batch["next", "agents", "status"][ended]
             stats["train_arrival_rate"] = float((final == 1).float().mean())
+            self.counters["train_arrivals"] += int((final == 1).sum())
             stats["episodes_ended"] = int(ended.sum())
         return stats
 

@@ -94,6 +94,9 @@ def test_paper_preset_uses_table_one():
     ("experiment.final_eval_compare=[nope]", "nope"), ("logger.backends=[paper]", "logger"),
     ("algo._target_=flock_torchrl.task.TaskConfig", "Algorithm"),
     ("experiment.batch_size=lots", "batch_size"), ("experiment.stop_after_frames=0", "stop_after"),
+    ("experiment.stop_without_arrival_frames=0", "stop_without_arrival_frames=0"),
+    ("env=vmas_navigation algo.actor=mlp experiment.stop_without_arrival_frames=10",
+     "counts the arrivals of env.kind=flocking only, not 'vmas'"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
     ("algo.proposal_penalty=-1", "proposal_penalty"),
@@ -106,7 +109,7 @@ def test_paper_preset_uses_table_one():
 ])
 def test_bad_training_settings_are_named(override, named):
     with pytest.raises(TrainConfigError, match=named):
-        train_config(override)
+        train_config(*override.split())
 
 
 # ---------------------------------------------------------------- learning
@@ -241,6 +244,23 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
     resumed = Experiment(train_config(), tmp_path)
     restore(resumed, tmp_path)
     assert resumed.counters["frames"] == 512
+
+
+def test_a_run_without_a_training_arrival_stops_with_a_checkpoint(tmp_path, capsys):
+    """experiment.stop_without_arrival_frames: 512 frames of 8 episodes are 64 steps each, too
+    few for an untrained actor to arrive; the run stops there as on a signal (checkpointed, no
+    final evaluation) and a resume, which drops the option unless given again, goes on."""
+    cfg = train_config("experiment.stop_without_arrival_frames=512", "experiment.final_eval=true",
+                       "experiment.final_eval_episodes=2")
+    stats = run(cfg, tmp_path)
+    assert stats["stopped_by"] == "no_arrival" and stats["frames"] == 512
+    assert stats["train_arrivals"] == 0
+    captured = capsys.readouterr()
+    assert "no training episode ended with an arrival in 512 frames" in captured.out + captured.err
+    assert not (tmp_path / "eval").exists()
+    assert find_checkpoint(tmp_path).parent.parent == tmp_path
+    resumed = run(train_config(f"resume={tmp_path}"), tmp_path)
+    assert resumed["stopped_by"] is None and resumed["frames"] == 1024
 
 
 def test_sigkill_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path):
