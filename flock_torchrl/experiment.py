@@ -201,9 +201,9 @@ class Experiment:
         stats = {"reward_per_step": float(reward[active].mean()) if active.any() else 0.0}
         ended = batch["next", "done"].squeeze(-1)
         if self.flocking and ended.any():
-            final = batch["next", "agents", "status"][ended]
-            stats["train_arrival_rate"] = float((final == 1).float().mean())
-            self.counters["train_arrivals"] += int((final == 1).sum())
+            arrived = batch["next", "agents", "status"][ended] == 1
+            stats["train_arrival_rate"] = float(arrived.float().mean())
+            self.counters["train_arrivals"] += int(arrived.sum())
             stats["episodes_ended"] = int(ended.sum())
         return stats
 

@@ -15,15 +15,15 @@ autopilot's own):
 `OnboardPilot` is the UAV's side. It knows the scene from the layout (target and obstacles),
 its own position and velocity from its own state, its heading from its own last command, and
 keeps the newest relayed state of each other UAV. Every task step it builds its observation
-as FlockingEnv's `dynamics.observation_blocks` does for it (nearest flying
-neighbours among all N UAVs, those not relayed within `neighbour_timeout_s` counted absent),
-appends s_c to its window of the last `history_length` steps (zeros before the first; an
-actor trained on `tracks` windows gets its present neighbours' last `history_length` states
-instead, envs/history.py), runs the actor and turns the action into a velocity with the
-task's motion rule. Without a relay datagram within `neighbour_timeout_s` (a single UAV needs none) it does not decide: the
-autopilot's failsafe then holds it once `command_timeout_s` has passed without a set-point,
-and the window still advances by a frame without the unheard neighbours, so that after a gap
-it holds the last `history_length` steps, as in training.
+as FlockingEnv's `dynamics.observation_blocks` does for it (nearest flying neighbours among
+all N UAVs, those not relayed within `neighbour_timeout_s` counted absent), appends s_c to its
+window of the last `history_length` steps (zeros before the first; an actor trained on
+`tracks` windows gets its present neighbours' last `history_length` states instead,
+envs/history.py), runs the actor and turns the action into a velocity with the task's motion
+rule. Without a relay datagram within `neighbour_timeout_s` (a single UAV needs none) it does
+not decide: the autopilot's failsafe then holds it once `command_timeout_s` has passed without
+a set-point, and the window still advances by a frame without the unheard neighbours, so that
+after a gap it holds the last `history_length` steps, as in training.
 Relayed positions are moved by their velocity from their stamp to the UAV's present (back, when
 the twin's present ran ahead of a UAV whose clock lags), by at most `neighbour_timeout_s`.
 """
