@@ -18,6 +18,7 @@ Conventions shared by all metrics:
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -269,6 +270,44 @@ def welch_test(a: list[float], b: list[float]) -> dict[str, float | int]:
     greater = 1.0 - student_t_cdf(t, df)
     return {"difference": diff, "t": t, "df": df, "p_two_sided": 2.0 * min(greater, 1.0 - greater),
             "p_greater": greater, "n_a": len(a), "n_b": len(b)}
+
+
+def rank_sum_test(a: list[float], b: list[float],
+                  max_enumerated: int = 2_000_000) -> dict[str, float | int]:
+    """Wilcoxon-Mann-Whitney test of a against b: U of a (pairs a > b, ties a half), the
+    two-sided p (twice the smaller one-sided p) and the one-sided p of a tending to be
+    smaller (`p_less`) and larger (`p_greater`), by the exact permutation
+    distribution of the rank sum (midranks, so ties and infinities count right). Groups with
+    more than `max_enumerated` splits are refused rather than approximated."""
+    if not a or not b:
+        raise ValueError(f"rank_sum_test needs values in both groups, got {len(a)} and {len(b)}")
+    values = [float(v) for v in (*a, *b)]
+    if any(math.isnan(v) for v in values):
+        raise ValueError(f"rank_sum_test: NaN among {values}")
+    splits = math.comb(len(values), len(a))
+    if splits > max_enumerated:
+        raise ValueError(f"rank_sum_test: {len(a)} + {len(b)} values make {splits} splits, "
+                         f"more than max_enumerated={max_enumerated}")
+    order = sorted(range(len(values)), key=values.__getitem__)
+    ranks = [0.0] * len(values)
+    start = 0
+    while start < len(order):
+        end = start
+        while end + 1 < len(order) and values[order[end + 1]] == values[order[start]]:
+            end += 1
+        for k in range(start, end + 1):
+            ranks[order[k]] = (start + end) / 2 + 1
+        start = end + 1
+    observed = sum(ranks[: len(a)])
+    u = observed - len(a) * (len(a) + 1) / 2
+    lower = upper = 0
+    for chosen in itertools.combinations(ranks, len(a)):
+        total = sum(chosen)
+        lower += total <= observed + 1e-9
+        upper += total >= observed - 1e-9
+    p_less, p_greater = lower / splits, upper / splits
+    return {"u": u, "p_two_sided": min(1.0, 2.0 * min(p_less, p_greater)), "p_less": p_less,
+            "p_greater": p_greater, "n_a": len(a), "n_b": len(b)}
 
 
 def student_t_quantile(p: float, df: float) -> float:

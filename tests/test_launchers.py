@@ -171,3 +171,60 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
                               str(other)], capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0 and "protocol" in refused.stderr
     assert not (tmp_path / "no.json").exists()
+
+
+def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
+    """launch/learning_onset.py on the committed logs of the M = 6 penalty and DDPG runs:
+    each onset is the first online evaluation with F1 >= 0.1, DDPG seed 5 never arrives, and the
+    comparison is the rank-sum test of those onsets; a censored run stopped too early is refused."""
+    import csv
+    import json
+    import math
+    import shutil
+    from pathlib import Path
+
+    from flock_torchrl.metrics import rank_sum_test
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "learning_onset.py"
+    runs = root / "results/recipes/runs"
+    labels = {**{f"pp_seed{s}": runs / f"bcddpg_c256pp_m6_seed{s}" for s in range(6)},
+              **{f"ddpg_seed{s}": runs / f"ddpg_avg_m6_seed{s}" for s in range(6)}}
+    out = tmp_path / "onset.json"
+    result = subprocess.run([sys.executable, str(script), str(out),
+                             *[f"{label}={run}" for label, run in labels.items()],
+                             "--compare", "pp", "ddpg"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    payload = json.loads(out.read_text())
+
+    def first_arrival(run):
+        with (run / "logs/train/scalars/eval_online/F1_arrival_rate.csv").open() as file:
+            return next((int(f) for f, v in csv.reader(file) if float(v) >= 0.1), None)
+
+    expected = {label: first_arrival(run) for label, run in labels.items()}
+    assert {label: run["onset_frame"] for label, run in payload["runs"].items()} == expected
+    assert expected["ddpg_seed5"] is None and payload["groups"]["ddpg"]["arrived"] == 5
+    assert payload["groups"]["pp"]["arrived"] == 6
+    onsets = {name: [math.inf if expected[f"{name}_seed{s}"] is None
+                     else expected[f"{name}_seed{s}"] for s in range(6)] for name in ("pp", "ddpg")}
+    comparison = payload["comparisons"][0]
+    assert comparison["p_less"] == rank_sum_test(onsets["pp"], onsets["ddpg"])["p_less"]
+    # DDPG seed 5 cut after its first 0.2M frames: whether it would have arrived after the
+    # others' onsets is unknown
+    cut = tmp_path / "ddpg_cut"
+    shutil.copytree(labels["ddpg_seed5"], cut)
+    for csv_path in (cut / "logs/train/scalars").rglob("*.csv"):
+        with csv_path.open() as file:
+            rows = [row for row in csv.reader(file) if row and float(row[0]) <= 200_000]
+        with csv_path.open("w", newline="") as file:
+            csv.writer(file).writerows(rows)
+    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
+                              f"pp_seed0={labels['pp_seed0']}", f"ddpg_seed5={cut}",
+                              "--compare", "pp", "ddpg"], capture_output=True, text=True,
+                             timeout=120)
+    assert refused.returncode != 0 and "ddpg_seed5 never arrived but stopped at" in refused.stderr
+    assert not (tmp_path / "no.json").exists()
+    bad = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), "pp_seed0"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "['pp_seed0']: each run is LABEL=RUN_DIR" in bad.stderr

@@ -15,6 +15,7 @@ from flock_torchrl.metrics import (
     per_episode_metrics,
     student_t_quantile,
     summarize,
+    rank_sum_test,
     welch_test,
 )
 from flock_torchrl.task import TaskConfig
@@ -232,6 +233,32 @@ def test_welch_test_refuses_too_few_values_and_constant_groups():
         welch_test([0.9], [0.8, 0.7])
     with pytest.raises(ValueError, match="both groups are constant"):
         welch_test([0.9, 0.9], [0.8, 0.8])
+
+
+def test_rank_sum_test_matches_scipy_exact_mann_whitney():
+    stats = pytest.importorskip("scipy.stats")
+    a, b = [0.15, 0.30, 0.35, 0.40, 0.45, 0.50], [0.31, 0.80, 0.41, 0.46, 0.451, 0.9, 0.7]
+    result = rank_sum_test(a, b)
+    for alternative, key in (("two-sided", "p_two_sided"), ("less", "p_less"),
+                             ("greater", "p_greater")):
+        reference = stats.mannwhitneyu(a, b, method="exact", alternative=alternative)
+        assert result[key] == pytest.approx(float(reference.pvalue), rel=1e-12)
+    assert result["u"] == float(stats.mannwhitneyu(a, b, method="exact").statistic)
+
+
+def test_rank_sum_test_counts_ties_and_infinities_by_midranks():
+    # ranks 1, 2.5, 2.5 | 4, 5.5, 5.5 (the two infinities tie); of the 20 splits, one has a
+    # rank sum <= 6 (the observed), and 19 have >= 6
+    result = rank_sum_test([1.0, 2.0, 2.0], [3.0, math.inf, math.inf])
+    assert result["u"] == 0.0
+    assert result["p_less"] == pytest.approx(1 / 20) and result["p_greater"] == 1.0
+    assert result["p_two_sided"] == pytest.approx(2 / 20)
+    with pytest.raises(ValueError, match="values in both groups, got 0 and 1"):
+        rank_sum_test([], [1.0])
+    with pytest.raises(ValueError, match="NaN among"):
+        rank_sum_test([math.nan], [1.0])
+    with pytest.raises(ValueError, match="make 184756 splits, more than max_enumerated=1000"):
+        rank_sum_test(list(range(10)), list(range(10)), max_enumerated=1000)
 
 
 # ---------------------------------------------------------------- real environment
