@@ -1,13 +1,14 @@
 """When training runs start to arrive, and the slow phase before it, from their periodic evaluations.
 
     python launch/learning_onset.py OUT.json LABEL=RUN_DIR [...] [--threshold 0.1] [--slow 0.1]
-        [--compare A B]
+        [--horizon FRAMES] [--compare A B]
 
 For each run: its onset, the first periodic evaluation of the online actor (`eval_online/`,
 else `eval/`) whose F1 reaches `--threshold`; the evaluations before it whose F8 (speed over
 v_max) is below `--slow`, the slow phase; the lowest F8 before the onset; the first training
 episode with an arrival when the run logged `train_arrival_rate`. A run that never reaches the
-threshold is censored at its last evaluation. Labels `<name>_seed<k>` form a group per name.
+threshold is censored at its last evaluation. `--horizon` reads every run up to that frame only,
+so that runs stopped there compare with longer ones. Labels `<name>_seed<k>` form a group per name.
 `--compare A B` (repeatable) adds the exact Wilcoxon-Mann-Whitney test of group A's onsets
 against B's, a censored run counting as later than any onset: `p_less` is the one-sided p of A
 starting earlier. A censored run whose last evaluation comes before an onset of the other group
@@ -34,18 +35,23 @@ def _scalar(run: Path, name: str) -> list[tuple[int, float]]:
         return [(int(float(frame)), float(value)) for frame, value in csv.reader(file) if frame]
 
 
-def onset(run: Path, threshold: float, slow: float) -> dict:
-    """The onset, the slow phase before it and the first training arrival of one run."""
-    part = "eval_online" if _scalar(run, "eval_online/F1_arrival_rate") else "eval"
-    arrival = _scalar(run, f"{part}/F1_arrival_rate")
+def onset(run: Path, threshold: float, slow: float, horizon: int | None = None) -> dict:
+    """The onset, the slow phase before it and the first training arrival of one run, reading
+    its logs up to `horizon` frames (None: all)."""
+    def scalar(name):
+        return [(f, v) for f, v in _scalar(run, name) if horizon is None or f <= horizon]
+
+    part = "eval_online" if scalar("eval_online/F1_arrival_rate") else "eval"
+    arrival = scalar(f"{part}/F1_arrival_rate")
     if not arrival:
-        raise SystemExit(f"{run}: no logs/train/scalars/eval*/F1_arrival_rate.csv")
-    speed = dict(_scalar(run, f"{part}/F8_normalized_velocity"))
+        raise SystemExit(f"{run}: no logs/train/scalars/eval*/F1_arrival_rate.csv"
+                         + ("" if horizon is None else f" up to {horizon} frames"))
+    speed = dict(scalar(f"{part}/F8_normalized_velocity"))
     start = next((frame for frame, value in arrival if value >= threshold), None)
     before = [frame for frame, _ in arrival if start is None or frame < start]
     slow_frames = [frame for frame in before if frame in speed and speed[frame] < slow]
-    seconds = dict(_scalar(run, "train_seconds"))
-    first_arrival = next((frame for frame, value in _scalar(run, "train_arrival_rate")
+    seconds = dict(scalar("train_seconds"))
+    first_arrival = next((frame for frame, value in scalar("train_arrival_rate")
                           if value > 0), None)
     return {"run": str(run), "scalars": part, "onset_frame": start,
             "onset_minutes": _minutes_at(seconds, start), "last_frame": arrival[-1][0],
@@ -117,12 +123,15 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR")
     parser.add_argument("--threshold", type=float, default=0.1)
     parser.add_argument("--slow", type=float, default=0.1)
+    parser.add_argument("--horizon", type=int, default=None)
     parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"))
     args = parser.parse_args()
     if not 0.0 < args.threshold <= 1.0:
         raise SystemExit(f"--threshold {args.threshold} must be in (0, 1]")
     if not 0.0 < args.slow <= 1.0:
         raise SystemExit(f"--slow {args.slow} must be in (0, 1]")
+    if args.horizon is not None and args.horizon <= 0:
+        raise SystemExit(f"--horizon {args.horizon} must be a positive frame count")
     pairs = [arg.partition("=") for arg in args.runs]
     bad = [arg for arg, (label, sep, run) in zip(args.runs, pairs) if not (label and sep and run)]
     if bad:
@@ -133,9 +142,10 @@ def main() -> None:
     missing = [run for _, _, run in pairs if not Path(run).is_dir()]
     if missing:
         raise SystemExit(f"{missing}: not a folder")
-    runs = {label: {"label": label, **onset(Path(run), args.threshold, args.slow)}
+    runs = {label: {"label": label, **onset(Path(run), args.threshold, args.slow, args.horizon)}
             for label, _, run in pairs}
-    payload = {"threshold": args.threshold, "slow": args.slow, "runs": runs,
+    payload = {"threshold": args.threshold, "slow": args.slow, "horizon": args.horizon,
+               "runs": runs,
                "groups": summary(runs),
                "comparisons": [compare(runs, a, b) for a, b in args.compare]}
     write_json_atomic(args.out, payload)

@@ -198,9 +198,10 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     payload = json.loads(out.read_text())
 
-    def first_arrival(run):
+    def first_arrival(run, horizon=math.inf):
         with (run / "logs/train/scalars/eval_online/F1_arrival_rate.csv").open() as file:
-            return next((int(f) for f, v in csv.reader(file) if float(v) >= 0.1), None)
+            return next((int(f) for f, v in csv.reader(file)
+                         if float(v) >= 0.1 and int(f) <= horizon), None)
 
     expected = {label: first_arrival(run) for label, run in labels.items()}
     assert {label: run["onset_frame"] for label, run in payload["runs"].items()} == expected
@@ -210,6 +211,15 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
                      else expected[f"{name}_seed{s}"] for s in range(6)] for name in ("pp", "ddpg")}
     comparison = payload["comparisons"][0]
     assert comparison["p_less"] == rank_sum_test(onsets["pp"], onsets["ddpg"])["p_less"]
+    early = subprocess.run([sys.executable, str(script), str(out), "--horizon", "350000",
+                            *[f"{label}={run}" for label, run in labels.items()]],
+                           capture_output=True, text=True, timeout=120)
+    assert early.returncode == 0, early.stderr[-3000:]
+    runs_early = json.loads(out.read_text())["runs"]
+    assert {label: run["onset_frame"] for label, run in runs_early.items()} == {
+        label: first_arrival(run, 350_000) for label, run in labels.items()}
+    assert max(run["last_frame"] for run in runs_early.values()) <= 350_000
+    assert sum(run["onset_frame"] is None for run in runs_early.values()) >= 6
     # DDPG seed 5 cut after its first 0.2M frames: whether it would have arrived after the
     # others' onsets is unknown
     cut = tmp_path / "ddpg_cut"
