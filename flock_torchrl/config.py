@@ -237,6 +237,14 @@ class TrainConfig:
             if self.experiment.stop_without_arrival_frames is not None:
                 raise TrainConfigError(f"experiment.stop_without_arrival_frames counts the "
                                        f"arrivals of env.kind=flocking only, not {env.kind!r}")
+        slow_free = self.algo.get("action_penalty_slow_free")
+        if slow_free is not None:
+            mode = env.task_config().action_mode if env.kind == "flocking" else None
+            if mode != "heading":
+                raise TrainConfigError(
+                    f"algo.action_penalty_slow_free={slow_free} treats action 0 as the speed of "
+                    f"the flocking task's heading mode; here env.kind={env.kind!r}"
+                    + ("" if mode is None else f", action_mode={mode!r}"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

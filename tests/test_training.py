@@ -11,6 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from flock_torchrl import CONF_DIR
+from flock_torchrl.algorithms.ddpg import outside_spared
 from flock_torchrl.checkpoint import find_checkpoint, load_trained_policy, restore
 from flock_torchrl.config import TrainConfigError, train_config_from_hydra
 from flock_torchrl.evaluate import EvalConfig, evaluate
@@ -99,6 +100,10 @@ def test_paper_preset_uses_table_one():
      "counts the arrivals of env.kind=flocking only, not 'vmas'"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
+    ("algo.action_penalty_slow_free=-1", "action_penalty_slow_free=-1 must be >= 0 or null"),
+    ("algo.action_penalty_slow_free=0 +env.task.action_mode=force",
+     "action_penalty_slow_free=0 treats action 0 as the speed of the flocking task's heading "
+     "mode; here env.kind='flocking', action_mode='force'"),
     ("algo.proposal_penalty=-1", "proposal_penalty"),
     ("experiment.lr_end_fraction=1.5", "lr_end_fraction"),
     ("algo.policy_average_tau=2", "policy_average_tau"),
@@ -177,6 +182,31 @@ def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
                              algorithm.actor_optimizer.param_groups for p in group["params"]
                              if p.grad is not None)
     assert gradient[0.0] > 0 and gradient[0.05] > 0 and gradient[float(pre.abs().max())] == 0
+
+
+def test_slow_free_spares_a_range_with_its_own_slow_end_for_the_speed_action(tmp_path):
+    """With action_penalty_slow_free the speed pre-activation p_0 is spared in [-slow, free]
+    and the steering one in [-free, free]; slow = free is the symmetric penalty. The trained
+    actor's penalty is that function of its pre-activations."""
+    pre = torch.tensor([[-3.0, -3.0], [-0.5, 0.2], [0.3, 2.5], [2.5, -0.4]])
+    # free 2, slow 0.1: speed distances 2.9, 0.4, 0, 0.5; steer 1.0, 0, 0.5, 0
+    expected = torch.tensor([2.9, 1.0, 0.4, 0.0, 0.0, 0.5, 0.5, 0.0]).pow(2).mean()
+    torch.testing.assert_close(outside_spared(pre, 2.0, 0.1), expected)
+    torch.testing.assert_close(outside_spared(pre, 2.0, 2.0), outside_spared(pre, 2.0))
+    torch.testing.assert_close(outside_spared(pre, 2.0),
+                               torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.5, 0.0]).pow(2).mean())
+    experiment = Experiment(train_config("algo.action_penalty_free=0.2",
+                                         "algo.action_penalty_slow_free=0.0"), tmp_path)
+    experiment.train()
+    algorithm = experiment.algorithm
+    torch.manual_seed(0)
+    sample = experiment.buffer.sample(64)
+    actor_pre = algorithm._actor(sample.select(*algorithm._actor.in_keys, strict=False)).get(
+        ("agents", "action_preactivation")).detach()
+    penalty, _ = algorithm._action_penalty(sample)
+    torch.testing.assert_close(penalty.detach(), algorithm.config.action_penalty
+                               * outside_spared(actor_pre, 0.2, 0.0))
+    assert penalty > 0
 
 
 def test_averaged_policy_is_an_exponential_average_of_the_actor(tmp_path):

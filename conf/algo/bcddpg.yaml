@@ -20,5 +20,6 @@ scale_observations: true  # divide features by task constants so all are of orde
 reward_scale: 0.1  # rewards reach the critic multiplied by this
 action_penalty: 0.01  # weight of mean(max(|pre-tanh action| - action_penalty_free, 0)^2) in the actor loss; 0: off
 action_penalty_free: 0.0  # |pre-tanh action| the penalty spares; 0: penalize all (pulls speed towards v_max / 2)
+action_penalty_slow_free: null  # the slow end of the range spared for the speed action: [-this, action_penalty_free] (action_mode heading); smaller makes hovering cost; null: action_penalty_free
 proposal_penalty: 0.0  # weight of the same penalty on the pre-tanh proposals of the sub-actors (actor bcddpg, sub_actor_squash true); keeps them off the flat tails, where a proposal is a constant; 0: off
 policy_average_tau: 0.0  # > 0: the deployed and evaluated policy is an exponential average of the actor's weights, this rate per update (the online actor explores; its periodic F1 is logged as eval_online/); 0: the actor itself

@@ -28,6 +28,16 @@ ACTOR_KINDS = ("bcddpg", "mlp")
 OBS_KEYS = ["obs_target", "obs_neighbours", "obs_obstacles", "observation"]
 
 
+def outside_spared(pre: torch.Tensor, free: float, slow_free: float | None = None) -> torch.Tensor:
+    """mean(d^2), d the distance of each pre-activation from the spared range [-free, free];
+    with `slow_free`, the range of the first action component (speed) is [-slow_free, free]."""
+    if slow_free is None:
+        return (pre.abs() - free).clamp(min=0.0).pow(2).mean()
+    low = pre.new_full((pre.shape[-1],), free)
+    low[0] = slow_free
+    return ((pre - free).clamp(min=0.0) + (-low - pre).clamp(min=0.0)).pow(2).mean()
+
+
 @dataclass
 class DDPGConfig:
     """Settings of (BC)DDPG; `conf/algo/bcddpg.yaml` and `ddpg.yaml` comment each."""
@@ -41,6 +51,7 @@ class DDPGConfig:
     reward_scale: float = 0.1  # rewards are multiplied by this before they reach the critic
     action_penalty: float = 0.01  # weight of the pre-tanh action penalty in the actor loss
     action_penalty_free: float = 0.0  # pre-tanh magnitude the penalty spares (0: all penalized)
+    action_penalty_slow_free: float | None = None  # ... on the slow side of the speed action
     proposal_penalty: float = 0.0  # weight of the same penalty on BCDDPG's sub-actor proposals
     policy_average_tau: float = 0.0  # > 0: deploy an exponential average of the actor's weights
 
@@ -62,6 +73,9 @@ class DDPGConfig:
         if self.action_penalty_free < 0:
             raise AlgorithmConfigError(
                 f"algo.action_penalty_free={self.action_penalty_free} must be >= 0")
+        if self.action_penalty_slow_free is not None and self.action_penalty_slow_free < 0:
+            raise AlgorithmConfigError(f"algo.action_penalty_slow_free="
+                                       f"{self.action_penalty_slow_free} must be >= 0 or null")
         if self.proposal_penalty < 0:
             raise AlgorithmConfigError(
                 f"algo.proposal_penalty={self.proposal_penalty} must be >= 0")
@@ -201,7 +215,10 @@ class DDPG(Algorithm):
         log. The penalty keeps the actor off tanh's flat tails, where the gradient vanishes (a
         sub-actor whose proposal sits there is a constant the coupler cannot move); with
         `action_penalty_free` > 0 it spares |p| <= free, so it does not pull actions towards
-        the middle of their range (speed towards v_max / 2)."""
+        the middle of their range (speed towards v_max / 2). `action_penalty_slow_free` sets
+        the spared range's slow end for the speed action (action 0 of the heading mode): the
+        speed pre-activation is spared in [-slow_free, free], so a smaller slow_free makes
+        holding the UAV still cost what flying at full speed does not."""
         cfg = self.config
         if cfg.action_penalty == 0 and cfg.proposal_penalty == 0:
             return None, {}
@@ -211,13 +228,12 @@ class DDPG(Algorithm):
             proposed = torch.cat([p.flatten() for p in proposals()]) if cfg.proposal_penalty \
                 else None
 
-        def tails(values: torch.Tensor) -> torch.Tensor:
-            return (values.abs() - cfg.action_penalty_free).clamp(min=0.0).pow(2).mean()
-
-        total = cfg.action_penalty * tails(pre)
+        total = cfg.action_penalty * outside_spared(pre, cfg.action_penalty_free,
+                                                    cfg.action_penalty_slow_free)
         stats = {"action_preactivation_sq": pre.detach().pow(2).mean()}
         if proposed is not None:
-            total = total + cfg.proposal_penalty * tails(proposed)
+            total = total + cfg.proposal_penalty * outside_spared(proposed,
+                                                                  cfg.action_penalty_free)
             stats["proposal_preactivation_sq"] = proposed.detach().pow(2).mean()
         return total, stats
 
