@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_seed6=results/recipes/bcddpg_c256pp_m6_seed6_best.pt','bcddpg_c256pp_seed7=results/recipes/bcddpg_c256pp_m6_seed7_best.pt',apf_tight]
+- save_trajectories=false

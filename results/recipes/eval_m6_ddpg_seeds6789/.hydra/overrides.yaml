@@ -1,0 +1,2 @@
+- policies=['ddpg_seed6=results/recipes/ddpg_avg_m6_seed6_best.pt','ddpg_seed7=results/recipes/ddpg_avg_m6_seed7_best.pt','ddpg_seed8=results/recipes/ddpg_avg_m6_seed8_best.pt','ddpg_seed9=results/recipes/ddpg_avg_m6_seed9_best.pt',apf_tight]
+- save_trajectories=false
