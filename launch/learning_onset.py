@@ -55,7 +55,7 @@ def onset(run: Path, threshold: float, slow: float, horizon: int | None = None) 
                           if value > 0), None)
     return {"run": str(run), "scalars": part, "onset_frame": start,
             "onset_minutes": _minutes_at(seconds, start), "last_frame": arrival[-1][0],
-            "slow_evaluations": len(slow_frames),
+            "slow_evaluations": len(slow_frames) if speed else None,  # None: no F8 logged
             "slow_until_frame": max(slow_frames) if slow_frames else None,
             "lowest_speed_before_onset": min((speed[f] for f in before if f in speed),
                                              default=None),
@@ -107,7 +107,8 @@ def summary(runs: dict[str, dict]) -> dict[str, dict]:
         group.update(runs=len(members), arrived=len(started),
                      onset_median_frame=None if math.isinf(median) else median,
                      onset_frames=started,
-                     with_slow_phase=sum(run["slow_evaluations"] > 0 for run in members))
+                     with_slow_phase=sum((run["slow_evaluations"] or 0) > 0 for run in members),
+                     without_speed_logs=sum(run["slow_evaluations"] is None for run in members))
     return out
 
 
@@ -153,7 +154,8 @@ def main() -> None:
         start = "never" if run["onset_frame"] is None else f"{run['onset_frame'] / 1e6:.2f}M"
         lowest = run["lowest_speed_before_onset"]
         print(f"{label:28s} onset {start:>6s} (last {run['last_frame'] / 1e6:.2f}M)  slow "
-              f"evaluations {run['slow_evaluations']}, lowest F8 before onset "
+              f"evaluations {'-' if run['slow_evaluations'] is None else run['slow_evaluations']}"
+              f", lowest F8 before onset "
               f"{'-' if lowest is None else f'{lowest:.3f}'}")
     for result in payload["comparisons"]:
         print(f"{result['a']} against {result['b']}: U {result['u']:.1f}, p two-sided "

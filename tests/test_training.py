@@ -159,15 +159,21 @@ def test_tiny_training_writes_logs_checkpoints_and_policy(algo, tmp_path):
     assert (tmp_path / "logs" / "train" / "scalars" / "eval" / "F1_arrival_rate.csv").exists()
 
 
-def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
-    """The penalty is mean(max(|p| - free, 0)^2): 0 and no gradient inside [-free, free]."""
-    experiment = Experiment(train_config("algo.action_penalty_free=0.5"), tmp_path)
+def _trained_preactivations(tmp_path, *overrides):
+    """A tiny trained run's algorithm, a replay sample and its actor's pre-tanh actions."""
+    experiment = Experiment(train_config(*overrides), tmp_path)
     experiment.train()
     algorithm = experiment.algorithm
     torch.manual_seed(0)
     sample = experiment.buffer.sample(64)
     pre = algorithm._actor(sample.select(*algorithm._actor.in_keys, strict=False)).get(
         ("agents", "action_preactivation")).detach()
+    return algorithm, sample, pre
+
+
+def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
+    """The penalty is mean(max(|p| - free, 0)^2): 0 and no gradient inside [-free, free]."""
+    algorithm, sample, pre = _trained_preactivations(tmp_path, "algo.action_penalty_free=0.5")
     assert pre.abs().max() > 0.05
     gradient = {}
     for free in (0.0, 0.05, float(pre.abs().max())):
@@ -195,14 +201,8 @@ def test_slow_free_spares_a_range_with_its_own_slow_end_for_the_speed_action(tmp
     torch.testing.assert_close(outside_spared(pre, 2.0, 2.0), outside_spared(pre, 2.0))
     torch.testing.assert_close(outside_spared(pre, 2.0),
                                torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.5, 0.0]).pow(2).mean())
-    experiment = Experiment(train_config("algo.action_penalty_free=0.2",
-                                         "algo.action_penalty_slow_free=0.0"), tmp_path)
-    experiment.train()
-    algorithm = experiment.algorithm
-    torch.manual_seed(0)
-    sample = experiment.buffer.sample(64)
-    actor_pre = algorithm._actor(sample.select(*algorithm._actor.in_keys, strict=False)).get(
-        ("agents", "action_preactivation")).detach()
+    algorithm, sample, actor_pre = _trained_preactivations(
+        tmp_path, "algo.action_penalty_free=0.2", "algo.action_penalty_slow_free=0.0")
     penalty, _ = algorithm._action_penalty(sample)
     torch.testing.assert_close(penalty.detach(), algorithm.config.action_penalty
                                * outside_spared(actor_pre, 0.2, 0.0))
