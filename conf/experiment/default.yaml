@@ -2,7 +2,7 @@
 total_frames: 2000000  # env frames (one frame: one step of one episode of N UAVs)
 max_wall_minutes: 40  # training stops here at the latest (periodic evaluations included)
 stop_after_frames: null  # end this invocation earlier; resume continues the same run
-stop_without_arrival_frames: null  # stop the run (checkpointed, no final eval) if no training episode arrived by here
+stop_without_arrival_frames: null  # stop the run (checkpointed, no final eval) if no training episode arrived by here (a run that learned had its first at 0.71M)
 frames_per_batch: 1024  # frames per collection (num_envs x steps)
 updates_per_batch: 8  # optimizer updates after each collection
 warmup_frames: 4096  # frames collected before the first update
