@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import statistics
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
@@ -81,9 +82,9 @@ def compare(runs: dict[str, dict], name_a: str, name_b: str) -> dict:
         if not members:
             raise SystemExit(f"--compare: no run of group {name!r}; groups: "
                              f"{sorted({group_name(label) for label in runs})}")
-    onsets = [run["onset_frame"] for run in runs.values() if run["onset_frame"] is not None
-              and group_name(run["label"]) in (name_a, name_b)]
-    for label, run in {**groups[name_a], **groups[name_b]}.items():
+    compared = {**groups[name_a], **groups[name_b]}
+    onsets = [run["onset_frame"] for run in compared.values() if run["onset_frame"] is not None]
+    for label, run in compared.items():
         if run["onset_frame"] is None and any(frame > run["last_frame"] for frame in onsets):
             raise SystemExit(f"--compare {name_a} {name_b}: {label} never arrived but stopped at "
                              f"{run['last_frame']} frames, before an onset of the comparison")
@@ -103,19 +104,13 @@ def summary(runs: dict[str, dict]) -> dict[str, dict]:
     for group in out.values():
         members = [runs[label] for label in group["labels"]]
         started = sorted(run["onset_frame"] for run in members if run["onset_frame"] is not None)
-        median = _median(started + [math.inf] * (len(members) - len(started)))
+        median = float(statistics.median(started + [math.inf] * (len(members) - len(started))))
         group.update(runs=len(members), arrived=len(started),
                      onset_median_frame=None if math.isinf(median) else median,
                      onset_frames=started,
                      with_slow_phase=sum((run["slow_evaluations"] or 0) > 0 for run in members),
                      without_speed_logs=sum(run["slow_evaluations"] is None for run in members))
     return out
-
-
-def _median(values: list[float]) -> float:
-    """The median of sorted `values` (never-arrived runs as infinity last)."""
-    middle = len(values) // 2
-    return float(values[middle]) if len(values) % 2 else (values[middle - 1] + values[middle]) / 2
 
 
 def main() -> None:
