@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_sig03_seed2=results/recipes/bcddpg_c256pp_sig03_m6_seed2_best.pt','bcddpg_c256pp_sig03_seed3=results/recipes/bcddpg_c256pp_sig03_m6_seed3_best.pt',apf_tight]
+- save_trajectories=false

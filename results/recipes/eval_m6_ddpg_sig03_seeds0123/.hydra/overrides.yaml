@@ -1,0 +1,2 @@
+- policies=['ddpg_sig03_seed0=results/recipes/ddpg_sig03_m6_seed0_best.pt','ddpg_sig03_seed1=results/recipes/ddpg_sig03_m6_seed1_best.pt','ddpg_sig03_seed2=results/recipes/ddpg_sig03_m6_seed2_best.pt','ddpg_sig03_seed3=results/recipes/ddpg_sig03_m6_seed3_best.pt',apf_tight]
+- save_trajectories=false
