@@ -16,7 +16,7 @@ from flock_torchrl.twin.links import LinkConfig
 LOSS_BURST = [1.5, 2.5, 0.3]  # [start_s, end_s, loss], seconds from the fleet's first datagram
 OUTAGE = [2.5, 7.5]  # late enough that the start formation has spread out
 N = 3  # fewer UAVs than the clean flight: fewer UAV-UAV collisions muddle the fault checks
-SILENT_UAV, SILENT_AFTER_S = 2, 9.0  # fleet clock: after the 1 s the test gives it to resume
+SILENT_UAV, SILENT_AFTER_S = 2, 1.0  # fleet clock: before the faults, while every UAV flies
 RESTART_AT_S = 1.5
 STALE_AFTER_S = 0.3
 
@@ -40,7 +40,8 @@ def faulty_flight(tmp_path_factory):
 def restarted_flight(tmp_path_factory):
     """The twin killed (SIGKILL) and started again on the same ports mid-flight."""
     out = tmp_path_factory.mktemp("restart")
-    cfg = FlightConfig(n_agents=N, layout_seed=2, max_steps=300, restart_twin_at_s=RESTART_AT_S,
+    # room for a slow restart (12 s on a loaded machine): the flight ends once all UAVs are done
+    cfg = FlightConfig(n_agents=N, layout_seed=2, max_steps=600, restart_twin_at_s=RESTART_AT_S,
                        twin=[f"stale_after_s={STALE_AFTER_S}", "duration_s=40"], timeout_s=100)
     return out, run_flight(cfg, out)
 
@@ -64,7 +65,10 @@ def test_nothing_crashes(faulty_flight, restarted_flight):
 
 def test_the_links_applied_the_burst_and_the_outage(faulty_flight):
     _, result = faulty_flight
+    assert set(result["links"]) == {f"{d}/{i}" for d in ("uplink", "downlink") for i in range(N)}
     for name, direction in result["links"].items():
+        if name.endswith(f"/{SILENT_UAV}"):  # silent before the faults: nothing to drop
+            continue
         assert direction["dropped"]["outage"] > 0, name
         assert direction["dropped"]["window"] > 0, name
 
@@ -73,13 +77,17 @@ def test_the_fleet_holds_through_the_outage_and_resumes(faulty_flight):
     out, _ = faulty_flight
     holds = _events(out / "fleet" / "events.jsonl", "failsafe_hold")
     recovered = _events(out / "fleet" / "events.jsonl", "failsafe_recovered")
-    # a UAV that arrived or collided before its set-points timed out holds anyway, unlogged
-    flying = set(range(N)) - _done_before(out, OUTAGE[0] + 0.6)
-    assert len(flying) >= 2
+    # a UAV that arrived or collided before its set-points timed out holds anyway, unlogged;
+    # the silent UAV has held since it fell silent
+    flying = set(range(N)) - _done_before(out, OUTAGE[0] + 0.6) - {SILENT_UAV}
+    assert flying
     in_outage = [e for e in holds if OUTAGE[0] < e["boot_s"] < OUTAGE[0] + 1.0]
     assert {e["uav"] for e in in_outage} == flying
     after = [e for e in recovered if OUTAGE[1] <= e["boot_s"] < OUTAGE[1] + 1.0]
-    assert {e["uav"] for e in after} == flying
+    # holding UAVs brake from full speed: two close ones may still collide in the outage
+    resumable = flying - _done_before(out, OUTAGE[1] + 1.0)
+    assert resumable, "every UAV that held collided before the outage ended"
+    assert {e["uav"] for e in after} == resumable
 
 
 def test_the_twin_marks_uavs_stale_in_the_outage_and_recovers(faulty_flight):
@@ -88,8 +96,9 @@ def test_the_twin_marks_uavs_stale_in_the_outage_and_recovers(faulty_flight):
     recovered = _events(out / "twin" / "events.jsonl", "recovered")
     assert {e["uav"] for e in stale} >= set(range(N)) - _done_before(out, OUTAGE[0])
     # one that arrived or collided unseen in the outage is done when its reports resume
-    flying_after = set(range(N)) - _done_before(out, OUTAGE[1])
-    assert {e["uav"] for e in recovered} >= flying_after  # the silent UAV falls silent later
+    flying_after = set(range(N)) - _done_before(out, OUTAGE[1]) - {SILENT_UAV}
+    assert {e["uav"] for e in recovered} >= flying_after
+    assert SILENT_UAV not in {e["uav"] for e in recovered}
 
 
 def test_no_uav_is_ever_commanded_from_stale_state(faulty_flight, restarted_flight):
@@ -106,20 +115,19 @@ def test_no_uav_is_ever_commanded_from_stale_state(faulty_flight, restarted_flig
 
 def test_a_uav_that_stops_reporting_is_never_commanded_again(faulty_flight):
     out, _ = faulty_flight
-    if SILENT_UAV in _done_before(out, SILENT_AFTER_S):
-        pytest.skip(f"UAV {SILENT_UAV} arrived or collided before it was due to fall silent")
+    assert SILENT_UAV not in _done_before(out, SILENT_AFTER_S)  # it fell silent in flight
     ticks = [json.loads(line) for line in (out / "twin" / "ticks.jsonl").read_text().splitlines()]
     assert ticks[-1]["stale"][SILENT_UAV]
     changes = [e["kind"] for e in read_events(out / "twin" / "events.jsonl")
                if e.get("uav") == SILENT_UAV and e["kind"] in ("stale", "recovered")]
-    assert changes[-1] == "stale" and changes.count("stale") >= 2  # the outage, then silence
-    # within 1 s of falling silent it holds (no set-point for command_timeout_s, 0.5 s), unless
-    # it arrived or collided first; a UAV braking to hold may still drift in and arrive
-    held = [e for e in _events(out / "fleet" / "events.jsonl", "failsafe_hold")
-            if e["uav"] == SILENT_UAV and SILENT_AFTER_S < e["clock"] < SILENT_AFTER_S + 1.0]
-    ended = [e for e in _events(out / "fleet" / "events.jsonl", "status")
-             if e["uav"] == SILENT_UAV and e["step"] * 0.05 < SILENT_AFTER_S + 1.0]
-    assert held or ended
+    assert changes == ["stale"]  # silent from then on: not even the outage's end revives it
+    # within 1 s of falling silent it holds (no set-point for command_timeout_s, 0.5 s), and
+    # holds to the end: it is never commanded to resume
+    fleet_events = read_events(out / "fleet" / "events.jsonl")
+    held = [e for e in fleet_events if e["kind"] == "failsafe_hold" and e["uav"] == SILENT_UAV]
+    assert held and SILENT_AFTER_S < held[0]["clock"] < SILENT_AFTER_S + 1.0
+    assert not [e for e in fleet_events
+                if e["kind"] == "failsafe_recovered" and e["uav"] == SILENT_UAV]
 
 
 def test_the_restarted_twin_takes_over(restarted_flight):
@@ -138,7 +146,7 @@ def test_the_restarted_twin_takes_over(restarted_flight):
 
 
 def test_reordered_datagrams_are_logged_and_dropped(faulty_flight):
-    out, result = faulty_flight
+    _, result = faulty_flight
     assert result["twin"]["events"].get("out_of_order_sample", 0) > 0
     assert result["fleet"]["events"].get("out_of_order_setpoint", 0) > 0
 
