@@ -438,7 +438,7 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"recipes/{a}_m6_seed{s}_best.pt" for a in
                                     ("bcddpg_c256pp", "ddpg_avg") for s in (6, 7, 8, 9)],
                                   *[f"recipes/{a}_sig03_m6_seed{s}_best.pt" for a in
-                                    ("bcddpg_c256pp", "ddpg") for s in (0, 1, 2, 3)],
+                                    ("bcddpg_c256pp", "ddpg") for s in (0, 1, 2, 3, 4, 5)],
                                   "recipes/ddpg_avg_m6_seed5_last.pt",
                                   "recipes/bcddpg_c256trk_m6_seed1_last.pt"])
 def test_committed_policies_still_load_and_fly(name):

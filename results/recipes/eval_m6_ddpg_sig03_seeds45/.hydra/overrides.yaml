@@ -1,0 +1,2 @@
+- policies=['ddpg_sig03_seed4=results/recipes/ddpg_sig03_m6_seed4_best.pt','ddpg_sig03_seed5=results/recipes/ddpg_sig03_m6_seed5_best.pt',apf_tight]
+- save_trajectories=false
