@@ -30,8 +30,8 @@ def faulty_flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults")
     link = LinkConfig(latency_s=0.02, jitter_s=0.01, reorder=0.05, reorder_delay_s=0.08,
                       corrupt=0.03, truncate=0.03, loss_windows=[LOSS_BURST], outages=[OUTAGE])
-    # layout 4: the two UAVs left flying collide with each other while holding in the outage in
-    # about 1 flight in 10 (measured; layout 2: 1 in 5)
+    # layout 4: the two UAVs left flying collided with each other while holding in the outage in
+    # 1 of 15 flights measured (layout 2: 4 of 19)
     cfg = FlightConfig(n_agents=N, layout_seed=4, max_steps=240, uplink=link, downlink=link,
                        fleet=[f"silent_uavs=[{SILENT_UAV}]", f"silent_after_s={SILENT_AFTER_S}"],
                        twin=[f"stale_after_s={STALE_AFTER_S}", "duration_s=40"], timeout_s=100)
