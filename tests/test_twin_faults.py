@@ -9,6 +9,7 @@ import json
 
 import pytest
 
+from flock_torchrl import dynamics as dyn
 from flock_torchrl.twin.events import read_events
 from flock_torchrl.twin.harness import FlightConfig, run_flight
 from flock_torchrl.twin.links import LinkConfig
@@ -116,7 +117,7 @@ def test_no_uav_is_ever_commanded_from_stale_state(faulty_flight, restarted_flig
 
 
 def test_a_uav_that_stops_reporting_is_never_commanded_again(faulty_flight):
-    out, _ = faulty_flight
+    out, result = faulty_flight
     assert SILENT_UAV not in _done_before(out, SILENT_AFTER_S)  # it fell silent in flight
     ticks = [json.loads(line) for line in (out / "twin" / "ticks.jsonl").read_text().splitlines()]
     assert ticks[-1]["stale"][SILENT_UAV]
@@ -130,6 +131,7 @@ def test_a_uav_that_stops_reporting_is_never_commanded_again(faulty_flight):
     assert held and SILENT_AFTER_S < held[0]["clock"] < SILENT_AFTER_S + 1.0
     assert not [e for e in fleet_events
                 if e["kind"] == "failsafe_recovered" and e["uav"] == SILENT_UAV]
+    assert result["fleet"]["final_status"][SILENT_UAV] != dyn.ARRIVED  # it held: never arrived
 
 
 def test_the_restarted_twin_takes_over(restarted_flight):
