@@ -238,3 +238,72 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     bad = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), "pp_seed0"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "['pp_seed0']: each run is LABEL=RUN_DIR" in bad.stderr
+
+
+def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
+    """launch/history_ablation.py: the past steps of the window are replaced and the present
+    kept; the replaced window reaches the actor's LSTM and the environment's window is put
+    back; with the window untouched the script's F1 is that of flying the actor itself; an actor
+    without a window is refused before anything flies."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from flock_torchrl.checkpoint import load_trained_policy
+    from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+    from flock_torchrl.envs.history import NEIGHBOUR_HISTORY
+    from flock_torchrl.evaluate import EvalConfig, layout_seed
+    from flock_torchrl.metrics import evaluate_metrics
+    from flock_torchrl.rollout import fly_episodes, layouts_td
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "history_ablation.py"
+    spec = importlib.util.spec_from_file_location("history_ablation", script)
+    ablation = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablation)
+
+    window = torch.arange(2 * 4 * 3, dtype=torch.float32).reshape(2, 4, 3) + 1
+    zeroed = ablation.replaced_past(window, "past_zeroed")
+    repeated = ablation.replaced_past(window, "present_repeated")
+    assert torch.equal(ablation.replaced_past(window, "window"), window)
+    assert torch.equal(zeroed[:, -1], window[:, -1]) and not zeroed[:, :-1].any()
+    assert all(torch.equal(repeated[:, k], window[:, -1]) for k in range(4))
+    with pytest.raises(ValueError, match="'future'"):
+        ablation.ReplacedPast(torch.nn.Identity(), "future")
+
+    actor_path = root / "results/recipes/bcddpg_c256pp_sig03_m6_seed4_best.pt"
+    trained = load_trained_policy(str(actor_path))
+    task = trained.config.env.task_config().replace(crash_on_collision=True)
+    env = with_neighbour_history(FlockingEnv(num_envs=8, task=task), trained.history_length,
+                                 trained.neighbour_history)
+    td = env.reset(layouts_td(task, 8, layout_seed(EvalConfig(), 6)), set_state=True)
+    for _ in range(5):
+        td = env.step(trained.module(td.clone())).get("next")
+    seen = td.get(NEIGHBOUR_HISTORY).clone()
+    assert seen[..., :-1, :].any()
+    actions = {variant: ablation.ReplacedPast(trained.module, variant)(td.clone())
+               for variant in ablation.VARIANTS}
+    for variant, out in actions.items():
+        assert torch.equal(out.get(NEIGHBOUR_HISTORY), seen), variant
+    base = actions["window"].get(("agents", "action"))
+    assert torch.equal(base, trained.module(td.clone()).get(("agents", "action")))
+    for variant in ("past_zeroed", "present_repeated"):
+        assert not torch.equal(actions[variant].get(("agents", "action")), base), variant
+
+    out = tmp_path / "ablation.json"
+    result = subprocess.run([sys.executable, str(script), str(actor_path), "--episodes", "8",
+                             "--obstacles", "6", "--out", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    row = json.loads(out.read_text())["policies"][str(actor_path)]["6"]
+    assert set(row) == set(ablation.VARIANTS)
+    metrics = evaluate_metrics(fly_episodes(env, trained.module, layouts_td(
+        task, 8, layout_seed(EvalConfig(), 6))), task)
+    assert row["window"]["F1"] == round(float(metrics["F1_arrival_rate"]["mean"]), 4)
+    assert row["window"]["F3"] == round(float(metrics["F3_collision_rate"]["mean"]), 4)
+    ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
+    refused = subprocess.run([sys.executable, str(script), str(actor_path), str(ddpg),
+                              "--episodes", "2", "--out", str(tmp_path / "refused.json")],
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0 and "reads no neighbour window" in refused.stderr
+    assert str(ddpg) in refused.stderr and not (tmp_path / "refused.json").exists()
