@@ -8,6 +8,11 @@ s_c already holds the neighbours' velocities, so the past adds their change only
 whose F1 does not move when its past is replaced does not use it.
 
     python launch/history_ablation.py [--out OUT.json] [--obstacles 6 10] [--episodes 500] POLICY ...
+    python launch/history_ablation.py --summarize OUT.json
+
+The report's `change` is each replacement's F1 and F3 minus the window's, its mean over the
+policies and the 95 % t interval (policies as the unit); `--summarize` recomputes it from a
+report's rows, flying nothing.
 
 POLICY: a policy.pt, run folder or checkpoint of an actor with a neighbour window (BCDDPG).
 With 500 episodes the layouts are the protocol's, so `window` reproduces flock-eval's F1 and
@@ -17,6 +22,7 @@ F3. One torch thread.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -27,7 +33,7 @@ from flock_torchrl.checkpoint import load_trained_policy
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY
 from flock_torchrl.evaluate import EvalConfig, layout_seed, write_json_atomic
-from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.metrics import evaluate_metrics, summarize
 from flock_torchrl.rollout import fly_episodes, layouts_td
 
 VARIANTS = ("window", "past_zeroed", "present_repeated")
@@ -79,9 +85,39 @@ def ablation(trained, n_obstacles: int, episodes: int) -> dict:
     return out
 
 
+def changes(report: dict) -> dict:
+    """Per M and replaced variant: F1 and F3 minus the window's over the report's policies."""
+    rows = list(report["policies"].values())
+    out = {}
+    for m in rows[0]:
+        out[m] = {}
+        for variant in VARIANTS[1:]:
+            out[m][variant] = {}
+            for metric in ("F1", "F3"):
+                deltas = torch.tensor([row[m][variant][metric] - row[m]["window"][metric]
+                                       for row in rows if m in row])
+                summary = summarize(deltas)
+                out[m][variant][metric] = {
+                    "mean": round(summary["mean"], 4), "n": summary["n"],
+                    "ci95": None if summary["n"] < 2 else round(summary["ci95"], 4),
+                    "range": [round(float(deltas.min()), 4), round(float(deltas.max()), 4)]}
+    return out
+
+
+def print_changes(change: dict) -> None:
+    for m, variants in change.items():
+        cells = "  ".join(
+            f"{variant}: F1 {c['F1']['mean']:+.4f} ± {c['F1']['ci95'] or 0:.4f}, "
+            f"F3 {c['F3']['mean']:+.4f} ± {c['F3']['ci95'] or 0:.4f}"
+            for variant, c in variants.items())
+        print(f"change against the window, M={m}, {next(iter(variants.values()))['F1']['n']} "
+              f"policies: {cells}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("policies", nargs="+")
+    parser.add_argument("policies", nargs="*")
+    parser.add_argument("--summarize", default=None, metavar="REPORT")
     parser.add_argument("--out", default=None)
     parser.add_argument("--obstacles", type=int, nargs="+", default=[6, 10])
     parser.add_argument("--episodes", type=int, default=500)
@@ -89,6 +125,18 @@ def main() -> None:
     if args.episodes < 1 or any(m < 0 for m in args.obstacles):
         parser.error(f"--episodes {args.episodes} must be >= 1 and --obstacles {args.obstacles} "
                      f">= 0")
+    if args.summarize:
+        path = Path(args.summarize)
+        if args.policies or not path.is_file():
+            parser.error(f"--summarize {args.summarize!r} takes an existing report and no "
+                         f"policies (got {args.policies})")
+        report = json.loads(path.read_text())
+        report["change"] = changes(report)
+        print_changes(report["change"])
+        write_json_atomic(path, report)
+        return
+    if not args.policies:
+        parser.error("give at least one POLICY (or --summarize REPORT)")
     torch.set_num_threads(1)
     report = {"command": "python launch/history_ablation.py " + " ".join(sys.argv[1:]),
               "episodes": args.episodes, "threads": 1, "policies": {}}
@@ -109,6 +157,10 @@ def main() -> None:
         print(f"  {time.perf_counter() - start:.0f} s", flush=True)
         if args.out:
             write_json_atomic(Path(args.out), report)
+    report["change"] = changes(report)
+    print_changes(report["change"])
+    if args.out:
+        write_json_atomic(Path(args.out), report)
 
 
 if __name__ == "__main__":
