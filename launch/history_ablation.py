@@ -8,11 +8,12 @@ s_c already holds the neighbours' velocities, so the past adds their change only
 whose F1 does not move when its past is replaced does not use it.
 
     python launch/history_ablation.py [--out OUT.json] [--obstacles 6 10] [--episodes 500] POLICY ...
-    python launch/history_ablation.py --summarize OUT.json
+    python launch/history_ablation.py --summarize OUT.json [--group NAME=SUBSTRING ...]
 
 The report's `change` is each replacement's F1 and F3 minus the window's, its mean over the
-policies and the 95 % t interval (policies as the unit); `--summarize` recomputes it from a
-report's rows, flying nothing.
+policies and the 95 % t interval (policies as the unit), for all policies or for each
+`--group NAME=SUBSTRING` (the policies whose path holds SUBSTRING); `--summarize` recomputes it
+from a report's rows, flying nothing.
 
 POLICY: a policy.pt, run folder or checkpoint of an actor with a neighbour window (BCDDPG).
 With 500 episodes the layouts are the protocol's, so `window` reproduces flock-eval's F1 and
@@ -85,39 +86,48 @@ def ablation(trained, n_obstacles: int, episodes: int) -> dict:
     return out
 
 
-def changes(report: dict) -> dict:
-    """Per M and replaced variant: F1 and F3 minus the window's over the report's policies."""
-    rows = list(report["policies"].values())
+def changes(report: dict, groups: dict[str, str]) -> dict:
+    """Per group of policies (those whose path holds the group's substring), M and replaced
+    variant: F1 and F3 minus the window's."""
     out = {}
-    for m in rows[0]:
-        out[m] = {}
-        for variant in VARIANTS[1:]:
-            out[m][variant] = {}
-            for metric in ("F1", "F3"):
-                deltas = torch.tensor([row[m][variant][metric] - row[m]["window"][metric]
-                                       for row in rows if m in row])
-                summary = summarize(deltas)
-                out[m][variant][metric] = {
-                    "mean": round(summary["mean"], 4), "n": summary["n"],
-                    "ci95": None if summary["n"] < 2 else round(summary["ci95"], 4),
-                    "range": [round(float(deltas.min()), 4), round(float(deltas.max()), 4)]}
+    for name, part in groups.items():
+        rows = [row for path, row in report["policies"].items() if part in path]
+        if not rows:
+            raise SystemExit(f"group {name}={part!r}: no policy path holds {part!r}")
+        out[name] = {}
+        for m in rows[0]:
+            out[name][m] = {}
+            for variant in VARIANTS[1:]:
+                out[name][m][variant] = {}
+                for metric in ("F1", "F3"):
+                    deltas = torch.tensor([row[m][variant][metric] - row[m]["window"][metric]
+                                           for row in rows])
+                    summary = summarize(deltas)
+                    out[name][m][variant][metric] = {
+                        "mean": round(summary["mean"], 4), "n": summary["n"],
+                        "ci95": None if summary["n"] < 2 else round(summary["ci95"], 4),
+                        "range": [round(float(deltas.min()), 4), round(float(deltas.max()), 4)]}
     return out
 
 
 def print_changes(change: dict) -> None:
-    for m, variants in change.items():
-        cells = "  ".join(
-            f"{variant}: F1 {c['F1']['mean']:+.4f} ± {c['F1']['ci95'] or 0:.4f}, "
-            f"F3 {c['F3']['mean']:+.4f} ± {c['F3']['ci95'] or 0:.4f}"
-            for variant, c in variants.items())
-        print(f"change against the window, M={m}, {next(iter(variants.values()))['F1']['n']} "
-              f"policies: {cells}")
+    for name, per_m in change.items():
+        for m, variants in per_m.items():
+            cells = "  ".join(
+                f"{variant}: F1 {c['F1']['mean']:+.4f} ± {c['F1']['ci95'] or 0:.4f}, "
+                f"F3 {c['F3']['mean']:+.4f} ± {c['F3']['ci95'] or 0:.4f}"
+                for variant, c in variants.items())
+            print(f"{name} ({next(iter(variants.values()))['F1']['n']} policies), change "
+                  f"against the window at M={m}: {cells}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("policies", nargs="*")
     parser.add_argument("--summarize", default=None, metavar="REPORT")
+    parser.add_argument("--group", action="append", default=[], metavar="NAME=SUBSTRING",
+                        help="summarize the policies whose path holds SUBSTRING apart "
+                             "(repeatable; default: all policies as one group)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--obstacles", type=int, nargs="+", default=[6, 10])
     parser.add_argument("--episodes", type=int, default=500)
@@ -125,13 +135,18 @@ def main() -> None:
     if args.episodes < 1 or any(m < 0 for m in args.obstacles):
         parser.error(f"--episodes {args.episodes} must be >= 1 and --obstacles {args.obstacles} "
                      f">= 0")
+    groups = dict(group.partition("=")[::2] for group in args.group)
+    if any(not name or not part for name, part in groups.items()):
+        parser.error(f"--group {args.group} must each be NAME=SUBSTRING")
+    groups = groups or {"all": ""}
     if args.summarize:
         path = Path(args.summarize)
         if args.policies or not path.is_file():
             parser.error(f"--summarize {args.summarize!r} takes an existing report and no "
                          f"policies (got {args.policies})")
         report = json.loads(path.read_text())
-        report["change"] = changes(report)
+        report["change"] = changes(report, groups)
+        report["change_command"] = "python launch/history_ablation.py " + " ".join(sys.argv[1:])
         print_changes(report["change"])
         write_json_atomic(path, report)
         return
@@ -157,7 +172,7 @@ def main() -> None:
         print(f"  {time.perf_counter() - start:.0f} s", flush=True)
         if args.out:
             write_json_atomic(Path(args.out), report)
-    report["change"] = changes(report)
+    report["change"] = changes(report, groups)
     print_changes(report["change"])
     if args.out:
         write_json_atomic(Path(args.out), report)

@@ -301,14 +301,19 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
         task, 8, layout_seed(EvalConfig(), 6))), task)
     assert row["window"]["F1"] == round(float(metrics["F1_arrival_rate"]["mean"]), 4)
     assert row["window"]["F3"] == round(float(metrics["F3_collision_rate"]["mean"]), 4)
-    change = json.loads(out.read_text())["change"]["6"]
+    change = json.loads(out.read_text())["change"]["all"]["6"]
     for variant in ("past_zeroed", "present_repeated"):
         assert change[variant]["F1"]["n"] == 1
         assert change[variant]["F1"]["mean"] == round(row[variant]["F1"] - row["window"]["F1"], 4)
-    summarized = subprocess.run([sys.executable, str(script), "--summarize", str(out)],
+    summarized = subprocess.run([sys.executable, str(script), "--summarize", str(out),
+                                 "--group", "sig03=sig03", "--group", "all="],
+                                capture_output=True, text=True, timeout=120)
+    assert summarized.returncode != 0 and "NAME=SUBSTRING" in summarized.stderr
+    summarized = subprocess.run([sys.executable, str(script), "--summarize", str(out),
+                                 "--group", "sig03=sig03"],
                                 capture_output=True, text=True, timeout=120)
     assert summarized.returncode == 0, summarized.stderr[-3000:]
-    assert json.loads(out.read_text())["change"]["6"] == change
+    assert json.loads(out.read_text())["change"] == {"sig03": {"6": change}}
     ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
     refused = subprocess.run([sys.executable, str(script), str(actor_path), str(ddpg),
                               "--episodes", "2", "--out", str(tmp_path / "refused.json")],
