@@ -1,0 +1,3 @@
+- policies=['ddpg_d1_seed0=results/recipes/ddpg_d1_m6_seed0_best.pt','ddpg_d1_seed1=results/recipes/ddpg_d1_m6_seed1_best.pt','ddpg_d1_seed2=results/recipes/ddpg_d1_m6_seed2_best.pt','ddpg_d1_seed3=results/recipes/ddpg_d1_m6_seed3_best.pt',apf_tight]
+- +task.command_delay_steps=1
+- save_trajectories=false
