@@ -58,8 +58,9 @@ class ReplacedPast(torch.nn.Module):
 
     def __init__(self, actor, variant: str):
         super().__init__()
+        if variant not in VARIANTS:
+            raise ValueError(f"variant {variant!r} is not one of {VARIANTS}")
         self.actor, self.variant = actor, variant
-        replaced_past(torch.zeros(1, 2, 1), variant)  # a bad variant fails here, before flying
 
     def forward(self, td):
         window = td.get(NEIGHBOUR_HISTORY)
@@ -113,10 +114,10 @@ def changes(report: dict, groups: dict[str, str]) -> dict:
 def print_changes(change: dict) -> None:
     for name, per_m in change.items():
         for m, variants in per_m.items():
-            cells = "  ".join(
-                f"{variant}: F1 {c['F1']['mean']:+.4f} ± {c['F1']['ci95'] or 0:.4f}, "
-                f"F3 {c['F3']['mean']:+.4f} ± {c['F3']['ci95'] or 0:.4f}"
-                for variant, c in variants.items())
+            cells = "  ".join(f"{variant}: " + ", ".join(
+                f"{metric} {c[metric]['mean']:+.4f}"
+                + ("" if c[metric]["ci95"] is None else f" ± {c[metric]['ci95']:.4f}")
+                for metric in ("F1", "F3")) for variant, c in variants.items())
             print(f"{name} ({next(iter(variants.values()))['F1']['n']} policies), change "
                   f"against the window at M={m}: {cells}")
 
