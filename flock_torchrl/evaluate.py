@@ -62,6 +62,9 @@ class EvalConfig:
         if self.task.get("crash_on_collision", True) is not True:
             raise EvalConfigError("task.crash_on_collision=false: evaluation always crashes "
                                   "colliding UAVs (docs/evaluation.md)")
+        if self.task.get("n_obstacles_min") is not None:
+            raise EvalConfigError(f"task.n_obstacles_min={self.task['n_obstacles_min']!r}: the "
+                                  "protocol flies each M of n_obstacles on its own")
         for m in {*self.n_obstacles, self.scene_obstacles}:
             self.task_for(m)
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -225,7 +228,9 @@ def evaluate_trained(train_cfg, run_dir: Path) -> dict:
     policies = [str(policy), *exp.final_eval_compare]
     if train_cfg.ddpg_checkpoint:
         policies.append(train_cfg.ddpg_checkpoint)
-    task = {k: v for k, v in train_cfg.env.task.items() if k != "crash_on_collision"}
+    # the protocol flies every M of final_eval_obstacles on its own: no mixed obstacle counts
+    task = {k: v for k, v in train_cfg.env.task.items()
+            if k not in ("crash_on_collision", "n_obstacles_min")}
     cfg = EvalConfig(policies=policies, n_obstacles=list(exp.final_eval_obstacles),
                      episodes=exp.final_eval_episodes, n_agents=train_cfg.env.n_agents,
                      device=train_cfg.device, threads=train_cfg.threads, task=task)

@@ -38,6 +38,9 @@ class TaskConfig:
     # world
     n_agents: int = 6  # N, UAVs per episode
     n_obstacles: int = 6  # M, disc obstacles per episode
+    # each episode draws its obstacle count uniformly from [n_obstacles_min, n_obstacles] and parks
+    # the unused slots out of reach (radius 0, outside sensing range); None: n_obstacles always
+    n_obstacles_min: int | None = None
     dt: float = 0.05  # seconds per step
     arena_half_size: float = 1.0  # area is [-h, h]^2
     uav_radius: float = 0.01
@@ -112,6 +115,10 @@ class TaskConfig:
         """Raise `TaskConfigError` naming the first bad value; return self."""
         _check(self.n_agents >= 1, "n_agents", self.n_agents, "must be >= 1")
         _check(self.n_obstacles >= 0, "n_obstacles", self.n_obstacles, "must be >= 0")
+        _check(self.n_obstacles_min is None or (isinstance(self.n_obstacles_min, int)
+                                                and 0 <= self.n_obstacles_min <= self.n_obstacles),
+               "n_obstacles_min", self.n_obstacles_min,
+               f"must be null or an int in [0, n_obstacles = {self.n_obstacles}]")
         for name in ("dt", "arena_half_size", "uav_radius", "target_radius", "obstacle_radius_min",
                      "obstacle_radius_max", "v_max", "theta_max", "max_accel", "d1", "d2", "d3",
                      "formation_spacing", "obstacle_sensing_range"):

@@ -8,6 +8,7 @@ from torchrl.envs.utils import check_env_specs
 
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.envs import FlockingEnv, LayoutError, sample_layouts
+from flock_torchrl.envs.layout import parked_obstacle_centre, present_obstacles
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
 FAR_TARGET = [0.9, 0.0]
@@ -313,6 +314,39 @@ def test_ten_obstacles_can_be_placed():
     assert env.reset()["obstacle_pos"].shape == (64, 10, 2)
 
 
+def test_mixed_obstacle_counts_place_some_and_park_the_rest():
+    task = TaskConfig(n_obstacles=10, n_obstacles_min=5)
+    lay = sample_layouts(task, 3000, torch.Generator().manual_seed(0))
+    counts = present_obstacles(lay.obstacle_radius)
+    share = torch.bincount(counts, minlength=11)[5:] / 3000
+    assert counts.min() == 5 and counts.max() == 10
+    assert (share - 1 / 6).abs().max() < 0.03  # uniform: redraws keep each layout's count
+    slot = torch.arange(10)
+    placed = slot < counts[:, None]
+    assert (lay.obstacle_radius[placed] >= task.obstacle_radius_min).all()
+    assert (lay.obstacle_radius[~placed] == 0).all()
+    assert (lay.obstacle_pos[~placed] == parked_obstacle_centre(task)).all()
+    again = sample_layouts(task, 3000, torch.Generator().manual_seed(0))
+    assert torch.equal(again.obstacle_pos, lay.obstacle_pos)
+
+
+def test_parked_obstacles_are_never_seen_or_hit():
+    task = TaskConfig(n_obstacles=10, n_obstacles_min=0, crash_on_collision=False)
+    env = FlockingEnv(num_envs=256, seed=3, task=task)
+    td = env.rollout(60, break_when_any_done=False)
+    counts = present_obstacles(td["obstacle_radius"][:, 0])
+    assert counts.min() == 0 and counts.max() == 10
+    flags = td["next", "agents", "obs_obstacles"].unflatten(-1, (3, dyn.OBSTACLE_SLOT_SIZE))
+    seen = (flags[..., dyn.OBSTACLE_FLAG] > 0).sum(-1)  # [B, T, N]
+    # every UAV of an empty layout sees nothing; elsewhere no more than the placed ones
+    assert (seen[counts == 0] == 0).all()
+    assert (seen <= counts.clamp(max=3)[:, None, None]).all()
+    surface = dyn.obstacle_surface_distance(td["next", "agents", "pos"].flatten(1, 2),
+                                            td["obstacle_pos"][:, 0], td["obstacle_radius"][:, 0])
+    parked = torch.arange(10) >= counts[:, None]  # [B, M]
+    assert (surface.transpose(1, 2)[parked] > 1 + task.obstacle_sensing_range).all()
+
+
 def test_unplaceable_layout_raises_naming_the_parameters():
     task = TaskConfig(n_obstacles=9, obstacle_lateral_offset=0.1, layout_max_redraws=3)
     with pytest.raises(LayoutError, match="n_obstacles=9"):
@@ -380,6 +414,8 @@ def test_runs_on_cuda():
     ({"velocity_lag": 0.0}, "velocity_lag"), ({"velocity_lag": 1.5}, "velocity_lag"),
     ({"command_delay_steps": -1}, "command_delay_steps"),
     ({"command_delay_steps": 1.5}, "command_delay_steps"),
+    ({"n_obstacles_min": 7}, "n_obstacles_min"), ({"n_obstacles_min": -1}, "n_obstacles_min"),
+    ({"n_obstacles_min": 2.5}, "n_obstacles_min"),
 ])
 def test_bad_task_values_are_named_before_any_work(override, name):
     with pytest.raises(TaskConfigError, match=name):

@@ -14,9 +14,10 @@ from flock_torchrl import CONF_DIR
 from flock_torchrl.algorithms.ddpg import outside_spared
 from flock_torchrl.checkpoint import find_checkpoint, load_trained_policy, restore
 from flock_torchrl.config import TrainConfigError, train_config_from_hydra
-from flock_torchrl.evaluate import EvalConfig, evaluate
+from flock_torchrl.evaluate import EvalConfig, EvalConfigError, evaluate
 from flock_torchrl.experiment import Experiment, TrainingDivergedError
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.envs.layout import present_obstacles
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import make_policy
 from flock_torchrl.rollout import fly_episodes, layouts_td
@@ -336,6 +337,23 @@ def test_multirun_of_two_seeds(tmp_path):
     a = torch.load(sweep / runs[0] / "policy.pt", weights_only=False)["actor"]
     b = torch.load(sweep / runs[1] / "policy.pt", weights_only=False)["actor"]
     assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_mixed_obstacle_counts_train_and_validate_mixed_and_evaluate_each_count(tmp_path):
+    cfg = train_config("env.n_obstacles=8", "+env.task.n_obstacles_min=4",
+                       "experiment.total_frames=512", "experiment.eval_episodes=40",
+                       "experiment.final_eval=true", "experiment.final_eval_episodes=2",
+                       "experiment.final_eval_obstacles=[3]", "experiment.final_eval_compare=[]")
+    experiment = Experiment(cfg, tmp_path / "probe")
+    counts = present_obstacles(experiment.eval_layouts["obstacle_radius"])
+    assert counts.min() >= 4 and counts.max() <= 8 and len(counts.unique()) > 2
+    stats = run(cfg, tmp_path / "run")  # the protocol at M = 3 is below the training minimum
+    assert stats["frames"] == 512
+    report = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
+    assert report["config"]["n_obstacles"] == [3]
+    assert "n_obstacles_min" not in report["config"]["task"]
+    with pytest.raises(EvalConfigError, match="n_obstacles_min=4"):
+        EvalConfig(task={"n_obstacles_min": 4}).validate()
 
 
 def test_checkpoint_is_a_flock_eval_policy(tmp_path):

@@ -79,8 +79,10 @@ def _draw_starts(task: TaskConfig, count: int, offsets: torch.Tensor, generator,
 
 
 def _draw_obstacles(task: TaskConfig, start: torch.Tensor, target: torch.Tensor,
-                    agents: torch.Tensor, generator, device) -> tuple[torch.Tensor, ...]:
-    """Obstacles placed one by one in the S->G corridor; `ok` is False where one could not be."""
+                    agents: torch.Tensor, present: torch.Tensor, generator,
+                    device) -> tuple[torch.Tensor, ...]:
+    """The first `present` `[C]` obstacles placed one by one in the S->G corridor, the rest parked;
+    `ok` is False where one could not be placed."""
     count, m, tries = start.shape[0], task.n_obstacles, task.layout_tries_per_obstacle
     h = task.arena_half_size
     ok = torch.ones(count, dtype=torch.bool, device=device)
@@ -106,10 +108,26 @@ def _draw_obstacles(task: TaskConfig, start: torch.Tensor, target: torch.Tensor,
                     - radius[..., None] - radii[:, None, :k])
             valid &= (gaps >= task.obstacle_gap).all(-1)
         found, idx = _first_valid(valid)
-        ok &= found
         centres[:, k] = _pick(centre, idx)
         radii[:, k] = _pick(radius, idx)
+        parked = k >= present
+        found |= parked
+        centres[parked, k] = parked_obstacle_centre(task).to(device)
+        radii[parked, k] = 0.0
+        ok &= found
     return ok, centres, radii
+
+
+def parked_obstacle_centre(task: TaskConfig) -> torch.Tensor:
+    """Where a layout with fewer than `n_obstacles` obstacles keeps the unused slots (radius 0):
+    farther from the arena than any UAV can sense or touch."""
+    h = task.arena_half_size
+    return torch.tensor([3 * h + task.obstacle_sensing_range + task.d3, 0.0])
+
+
+def present_obstacles(obstacle_radius: torch.Tensor) -> torch.Tensor:
+    """Obstacles per layout, `[C]`: the slots not parked."""
+    return (obstacle_radius > 0).sum(-1)
 
 
 def sample_layouts(task: TaskConfig, count: int, generator: torch.Generator,
@@ -121,12 +139,18 @@ def sample_layouts(task: TaskConfig, count: int, generator: torch.Generator,
                   torch.zeros(count, task.n_obstacles, 2, device=device),
                   torch.zeros(count, task.n_obstacles, device=device))
     pending = torch.arange(count, device=device)
+    # drawn once per layout, so that redraws do not favour the counts that place more easily
+    present = (torch.full((count,), task.n_obstacles, device=device)
+               if task.n_obstacles_min is None else
+               torch.randint(task.n_obstacles_min, task.n_obstacles + 1, (count,),
+                             generator=generator, device=device))
     for _ in range(task.layout_max_redraws):
         if pending.numel() == 0:
             return out
         ok, target, agents, start = _draw_starts(task, pending.numel(), offsets, generator,
                                                       device)
-        ok_obs, centres, radii = _draw_obstacles(task, start, target, agents, generator, device)
+        ok_obs, centres, radii = _draw_obstacles(task, start, target, agents, present[pending],
+                                                 generator, device)
         ok &= ok_obs
         done = pending[ok]
         out.target_pos[done], out.agent_pos[done] = target[ok], agents[ok]
