@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_mix_seed0=results/recipes/bcddpg_c256pp_mix510_seed0_best.pt','bcddpg_c256pp_mix_seed1=results/recipes/bcddpg_c256pp_mix510_seed1_best.pt','bcddpg_c256pp_mix_seed2=results/recipes/bcddpg_c256pp_mix510_seed2_best.pt','bcddpg_c256pp_mix_seed3=results/recipes/bcddpg_c256pp_mix510_seed3_best.pt',apf_tight]
+- save_trajectories=false

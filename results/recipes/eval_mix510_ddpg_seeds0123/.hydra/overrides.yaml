@@ -1,0 +1,2 @@
+- policies=['ddpg_mix_seed0=results/recipes/ddpg_mix510_seed0_best.pt','ddpg_mix_seed1=results/recipes/ddpg_mix510_seed1_best.pt','ddpg_mix_seed2=results/recipes/ddpg_mix510_seed2_best.pt','ddpg_mix_seed3=results/recipes/ddpg_mix510_seed3_best.pt',apf_tight]
+- save_trajectories=false
