@@ -111,6 +111,11 @@ class TaskConfig:
             new.rewards = rewards
         return new.validate()
 
+    def protocol_task(self, n_obstacles: int) -> "TaskConfig":
+        """This task as the evaluation protocol flies it at M = `n_obstacles`: crashes on, that
+        one obstacle count in every episode."""
+        return self.replace(n_obstacles=n_obstacles, n_obstacles_min=None, crash_on_collision=True)
+
     def validate(self) -> "TaskConfig":
         """Raise `TaskConfigError` naming the first bad value; return self."""
         _check(self.n_agents >= 1, "n_agents", self.n_agents, "must be >= 1")

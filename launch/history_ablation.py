@@ -72,8 +72,7 @@ class ReplacedPast(torch.nn.Module):
 
 @torch.no_grad()
 def ablation(trained, n_obstacles: int, episodes: int) -> dict:
-    task = trained.config.env.task_config().replace(n_obstacles=n_obstacles, n_obstacles_min=None,
-                                                    crash_on_collision=True)
+    task = trained.config.env.task_config().protocol_task(n_obstacles)
     env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
                                  trained.history_length, trained.neighbour_history)
     layouts = layouts_td(task, episodes, layout_seed(EvalConfig(), n_obstacles))

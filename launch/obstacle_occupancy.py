@@ -31,8 +31,7 @@ def main() -> None:
     trained = load_trained_policy(args.policy)
     print(f"{args.policy}: share of UAV-steps seeing 0..k obstacles, {args.episodes} episodes")
     for m in args.obstacles:
-        task = trained.config.env.task_config().replace(n_obstacles=m, n_obstacles_min=None,
-                                                        crash_on_collision=True)
+        task = trained.config.env.task_config().protocol_task(m)
         env = with_neighbour_history(FlockingEnv(num_envs=args.episodes, task=task),
                                      trained.history_length, trained.neighbour_history)
         counts = torch.zeros(task.n_observed_obstacles + 1)

@@ -51,8 +51,7 @@ def saturation(path: str, n_obstacles: int, episodes: int, ablate: bool = False)
     trained = load_trained_policy(path)
     if trained.config.algo.get("actor") != "bcddpg":
         raise SystemExit(f"{path}: actor {trained.config.algo.get('actor')!r} has no sub-actors")
-    task = trained.config.env.task_config().replace(n_obstacles=n_obstacles, n_obstacles_min=None,
-                                                    crash_on_collision=True)
+    task = trained.config.env.task_config().protocol_task(n_obstacles)
     env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
                                  trained.history_length, trained.neighbour_history)
     layouts = layouts_td(task, episodes, layout_seed(EvalConfig(), n_obstacles))

@@ -22,8 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 @torch.no_grad()
 def profile(path: str, n_obstacles: int, episodes: int = 200, seed: int = 5) -> dict:
     trained = load_trained_policy(path)
-    task = trained.config.env.task_config().replace(n_obstacles=n_obstacles, n_obstacles_min=None,
-                                                    crash_on_collision=True)
+    task = trained.config.env.task_config().protocol_task(n_obstacles)
     env = with_neighbour_history(FlockingEnv(num_envs=episodes, task=task),
                                  trained.history_length, trained.neighbour_history)
     speeds, preactivations = [], []

@@ -330,6 +330,15 @@ def test_mixed_obstacle_counts_place_some_and_park_the_rest():
     assert torch.equal(again.obstacle_pos, lay.obstacle_pos)
 
 
+def test_protocol_task_fixes_the_count_and_crashes():
+    mixed = TaskConfig(n_obstacles=10, n_obstacles_min=5, crash_on_collision=False, v_max=0.2)
+    task = mixed.protocol_task(3)  # below the mix's minimum: the mix is dropped, not checked
+    assert (task.n_obstacles, task.n_obstacles_min, task.crash_on_collision) == (3, None, True)
+    assert task.v_max == 0.2
+    assert (present_obstacles(sample_layouts(task, 50, torch.Generator()).obstacle_radius)
+            == 3).all()
+
+
 def test_parked_obstacles_are_never_seen_or_hit():
     task = TaskConfig(n_obstacles=10, n_obstacles_min=0, crash_on_collision=False)
     env = FlockingEnv(num_envs=256, seed=3, task=task)
