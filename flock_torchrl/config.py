@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,9 @@ class EnvConfig:
     neighbour_history: str = "frames"  # frames (each step's nearest) | tracks (envs/history.py)
     crash_on_collision: bool = False  # training option; evaluation always crashes
     crash_on_after_frames: int | None = None  # curriculum: crashes switch on from this frame
+    # training option: training and validation collide at d1 + this and d3 + this; the final
+    # evaluation and flock-eval keep the task's d1 and d3
+    collision_margin: float = 0.0
     task: dict[str, Any] = field(default_factory=dict)  # other TaskConfig fields
     kind: str = "flocking"  # flocking (FlockingEnv) | pettingzoo (our ParallelEnv) | vmas
     scenario: str | None = None  # kind=vmas: the VMAS scenario, e.g. navigation
@@ -40,12 +44,21 @@ class EnvConfig:
     scenario_kwargs: dict[str, Any] = field(default_factory=dict)  # kind=vmas: scenario args
 
     def task_config(self) -> TaskConfig:
+        """The training task: `task` with N, M, the crash setting and the collision margin."""
         try:
-            return TaskConfig().replace(**{**self.task, "n_agents": self.n_agents,
+            task = TaskConfig().replace(**{**self.task, "n_agents": self.n_agents,
                                            "n_obstacles": self.n_obstacles,
                                            "crash_on_collision": self.crash_on_collision})
         except TaskConfigError as error:
             raise TrainConfigError(f"env: {error}") from error
+        if not self.collision_margin:
+            return task
+        try:
+            return task.replace(d1=task.d1 + self.collision_margin,
+                                d3=task.d3 + self.collision_margin)
+        except TaskConfigError as error:
+            raise TrainConfigError(f"env.collision_margin={self.collision_margin!r}: "
+                                   f"{error}") from error
 
 
 @dataclass
@@ -129,6 +142,10 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         exp, env = self.experiment, self.env
+        if not (isinstance(env.collision_margin, (int, float))
+                and 0 <= env.collision_margin < math.inf):
+            raise TrainConfigError(f"env.collision_margin={env.collision_margin!r} must be a "
+                                   f"finite number >= 0")
         self.env.task_config()
         self.algorithm_config()
         positive = {"env.num_envs": env.num_envs, "env.history_length": env.history_length,
@@ -225,6 +242,10 @@ class TrainConfig:
                 raise TrainConfigError("env.kind=vmas needs env.scenario (e.g. navigation)")
             if env.max_steps < 1:
                 raise TrainConfigError(f"env.max_steps={env.max_steps!r} must be >= 1")
+        if env.kind == "vmas" and env.collision_margin:
+            raise TrainConfigError(f"env.collision_margin={env.collision_margin!r} widens the "
+                                   f"flocking task's collision distances; env.kind=vmas has its "
+                                   f"scenario's own")
         if env.kind != "flocking":
             if self.algo.get("actor") == "bcddpg":
                 raise TrainConfigError(

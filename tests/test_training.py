@@ -21,6 +21,7 @@ from flock_torchrl.envs.layout import present_obstacles
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import make_policy
 from flock_torchrl.rollout import fly_episodes, layouts_td
+from flock_torchrl.task import TaskConfig
 from flock_torchrl.train import run
 
 TINY = ["env.num_envs=8", "experiment.total_frames=1024", "experiment.frames_per_batch=128",
@@ -112,6 +113,10 @@ def test_paper_preset_uses_table_one():
     ("experiment.collector_workers=3", "collector_workers x env.num_envs"),
     ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
     ("init_from=/no/such/run", "init_from"), ("+env.task.velocity_lag=0", "velocity_lag"),
+    ("env.collision_margin=-0.01", "collision_margin=-0.01 must be a finite number >= 0"),
+    ("env.collision_margin=0.03", "collision_margin=0.03: task parameter d1=0.05 must be <= d2 = 0.04"),
+    ("env=vmas_navigation algo.actor=mlp env.collision_margin=0.01",
+     "collision_margin=0.01 widens the flocking task's collision distances"),
 ])
 def test_bad_training_settings_are_named(override, named):
     with pytest.raises(TrainConfigError, match=named):
@@ -354,6 +359,22 @@ def test_mixed_obstacle_counts_train_and_validate_mixed_and_evaluate_each_count(
     assert "n_obstacles_min" not in report["config"]["task"]
     with pytest.raises(EvalConfigError, match="n_obstacles_min=4"):
         EvalConfig(task={"n_obstacles_min": 4}).validate()
+
+
+def test_collision_margin_trains_and_validates_wider_and_evaluates_the_task(tmp_path):
+    cfg = train_config("env.collision_margin=0.005", "experiment.total_frames=512",
+                       "experiment.final_eval=true", "experiment.final_eval_episodes=2",
+                       "experiment.final_eval_obstacles=[3]", "experiment.final_eval_compare=[]")
+    # the same task as the overrides the margin study trained with (docs/training.md)
+    assert cfg.env.task_config() == train_config("+env.task.d1=0.025",
+                                                 "+env.task.d3=0.025").env.task_config()
+    experiment = Experiment(cfg, tmp_path / "probe")
+    assert (experiment.task.d1, experiment.task.d3) == (0.025, 0.025)
+    assert (experiment.eval_task.d1, experiment.eval_task.d3) == (0.025, 0.025)
+    run(cfg, tmp_path / "run")
+    report = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
+    task = TaskConfig().replace(**report["config"]["task"])
+    assert (task.d1, task.d3) == (0.02, 0.02)
 
 
 def test_checkpoint_is_a_flock_eval_policy(tmp_path):

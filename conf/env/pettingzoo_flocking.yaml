@@ -8,4 +8,5 @@ history_length: 4  # unused: the PettingZoo observation is s only (actor must be
 neighbour_history: frames  # unused, like history_length
 crash_on_collision: false  # colliding UAVs keep flying and pay the penalty
 crash_on_after_frames: null  # not available through PettingZoo
+collision_margin: 0.0  # training collides at d1 + this and d3 + this (evaluation: d1, d3)
 task: {}  # any other TaskConfig field (docs/task.md)

@@ -10,4 +10,5 @@ history_length: 4  # unused: only the flocking task has a neighbour history (act
 neighbour_history: frames  # unused, like history_length
 crash_on_collision: false  # unused by VMAS scenarios
 crash_on_after_frames: null  # unused by VMAS scenarios
+collision_margin: 0.0  # unused by VMAS scenarios (must stay 0)
 task: {}  # unused by VMAS scenarios
