@@ -1,0 +1,2 @@
+- policies=['ddpg_margin25_seed0=results/recipes/ddpg_margin25_seed0_best.pt','ddpg_margin25_seed1=results/recipes/ddpg_margin25_seed1_best.pt',apf_tight]
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['ddpg_margin25_seed2=results/recipes/ddpg_margin25_seed2_best.pt','ddpg_margin25_seed3=results/recipes/ddpg_margin25_seed3_best.pt',apf_tight]
+- save_trajectories=false
