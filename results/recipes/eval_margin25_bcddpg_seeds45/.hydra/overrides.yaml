@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_seed4=results/recipes/bcddpg_c256pp_margin25_seed4_best.pt','bcddpg_c256pp_margin25_seed5=results/recipes/bcddpg_c256pp_margin25_seed5_best.pt',apf_tight]
+- save_trajectories=false
