@@ -44,7 +44,7 @@ def parameters(experiment):
 # ---------------------------------------------------------------- configs
 @pytest.mark.parametrize("group, options", [
     ("env", ["flocking"]), ("algo", ["bcddpg", "ddpg"]),
-    ("experiment", ["default", "quick", "paper", "m8_averaged", "m6_penalty"]),
+    ("experiment", ["default", "quick", "paper", "m8_averaged", "m6_penalty", "m6_margin"]),
     ("logger", ["csv", "tensorboard", "wandb"]),
 ])
 def test_every_config_group_composes(group, options):
@@ -73,6 +73,19 @@ def test_m6_penalty_preset_equals_the_recipe_s_overrides():
     assert preset == spelled_out
     assert preset.env.n_obstacles == 6 and preset.algo["proposal_penalty"] == 0.01
     assert list(preset.algo["network"]["coupler_widths"]) == [256, 256]
+
+
+def test_m6_margin_preset_is_m6_penalty_with_the_margin_the_study_trained_with():
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        preset = train_config_from_hydra(compose("config", overrides=["experiment=m6_margin"]))
+        spelled_out = train_config_from_hydra(compose(
+            "config", overrides=["experiment=m6_penalty", "env.collision_margin=0.005"]))
+        study = train_config_from_hydra(compose(
+            "config", overrides=["experiment=m6_penalty", "+env.task.d1=0.025",
+                                 "+env.task.d3=0.025"]))
+    assert preset == spelled_out
+    assert preset.env.task_config() == study.env.task_config()
+    assert preset.algo == study.algo and preset.experiment == study.experiment
 
 
 def test_paper_preset_uses_table_one():
@@ -114,7 +127,8 @@ def test_paper_preset_uses_table_one():
     ("env.kind=gym", "env.kind"), ("env=vmas_navigation", "algo.actor=bcddpg"),
     ("init_from=/no/such/run", "init_from"), ("+env.task.velocity_lag=0", "velocity_lag"),
     ("env.collision_margin=-0.01", "collision_margin=-0.01 must be a finite number >= 0"),
-    ("env.collision_margin=0.03", "collision_margin=0.03: task parameter d1=0.05 must be <= d2 = 0.04"),
+    ("env.collision_margin=0.03",
+     "collision_margin=0.03: task parameter d1=0.05 must be <= d2 = 0.04"),
     ("env=vmas_navigation algo.actor=mlp env.collision_margin=0.01",
      "collision_margin=0.01 widens the flocking task's collision distances"),
 ])

@@ -1,0 +1,2 @@
+- policies=['ddpg_margin25_seed4=results/recipes/ddpg_margin25_seed4_best.pt','ddpg_margin25_seed5=results/recipes/ddpg_margin25_seed5_best.pt',apf_tight]
+- save_trajectories=false
