@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin0025_seed0=results/recipes/bcddpg_c256pp_margin0025_seed0_best.pt','bcddpg_c256pp_margin0025_seed1=results/recipes/bcddpg_c256pp_margin0025_seed1_best.pt',apf_tight]
+- save_trajectories=false
