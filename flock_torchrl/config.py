@@ -44,13 +44,17 @@ class EnvConfig:
     scenario_kwargs: dict[str, Any] = field(default_factory=dict)  # kind=vmas: scenario args
 
     def task_config(self) -> TaskConfig:
-        """The training task: `task` with N, M, the crash setting and the collision margin."""
+        """The task the policy is trained for: `task` with N, M and the crash setting."""
         try:
-            task = TaskConfig().replace(**{**self.task, "n_agents": self.n_agents,
+            return TaskConfig().replace(**{**self.task, "n_agents": self.n_agents,
                                            "n_obstacles": self.n_obstacles,
                                            "crash_on_collision": self.crash_on_collision})
         except TaskConfigError as error:
             raise TrainConfigError(f"env: {error}") from error
+
+    def training_task(self) -> TaskConfig:
+        """The task training and validation fly: `task_config()` with the collision margin."""
+        task = self.task_config()
         if not self.collision_margin:
             return task
         try:
@@ -146,7 +150,7 @@ class TrainConfig:
                 and 0 <= env.collision_margin < math.inf):
             raise TrainConfigError(f"env.collision_margin={env.collision_margin!r} must be a "
                                    f"finite number >= 0")
-        self.env.task_config()
+        self.env.training_task()
         self.algorithm_config()
         positive = {"env.num_envs": env.num_envs, "env.history_length": env.history_length,
                     "experiment.total_frames": exp.total_frames,

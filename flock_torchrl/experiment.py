@@ -39,7 +39,7 @@ class Experiment:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.device = torch.device(cfg.device)
-        self.task = cfg.env.task_config()
+        self.task = cfg.env.training_task()
         exp = cfg.experiment
         self.flocking = cfg.env.kind == "flocking"  # FlockingEnv itself, not a foreign env
         self.env = make_training_env(cfg.env, self.task, cfg.seed, self.device)

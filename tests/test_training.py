@@ -84,7 +84,7 @@ def test_m6_margin_preset_is_m6_penalty_with_the_margin_the_study_trained_with()
             "config", overrides=["experiment=m6_penalty", "+env.task.d1=0.025",
                                  "+env.task.d3=0.025"]))
     assert preset == spelled_out
-    assert preset.env.task_config() == study.env.task_config()
+    assert preset.env.training_task() == study.env.training_task()
     assert preset.algo == study.algo and preset.experiment == study.experiment
 
 
@@ -380,8 +380,10 @@ def test_collision_margin_trains_and_validates_wider_and_evaluates_the_task(tmp_
                        "experiment.final_eval=true", "experiment.final_eval_episodes=2",
                        "experiment.final_eval_obstacles=[3]", "experiment.final_eval_compare=[]")
     # the same task as the overrides the margin study trained with (docs/training.md)
-    assert cfg.env.task_config() == train_config("+env.task.d1=0.025",
-                                                 "+env.task.d3=0.025").env.task_config()
+    assert cfg.env.training_task() == train_config("+env.task.d1=0.025",
+                                                   "+env.task.d3=0.025").env.training_task()
+    # what the launch scripts and the twin read as the actor's task keeps the task's distances
+    assert (cfg.env.task_config().d1, cfg.env.task_config().d3) == (0.02, 0.02)
     experiment = Experiment(cfg, tmp_path / "probe")
     assert (experiment.task.d1, experiment.task.d3) == (0.025, 0.025)
     assert (experiment.eval_task.d1, experiment.eval_task.d3) == (0.025, 0.025)
