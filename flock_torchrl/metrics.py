@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 from typing import Any
 
 import torch
@@ -270,6 +271,42 @@ def welch_test(a: list[float], b: list[float]) -> dict[str, float | int]:
     greater = 1.0 - student_t_cdf(t, df)
     return {"difference": diff, "t": t, "df": df, "p_two_sided": 2.0 * min(greater, 1.0 - greater),
             "p_greater": greater, "n_a": len(a), "n_b": len(b)}
+
+
+def one_sample_t_test(values: list[float], reference: float) -> dict[str, float | int]:
+    """Student's t-test of mean(values) against a fixed `reference`: the difference, t, df, the
+    two-sided p and the one-sided p of mean(values) > reference."""
+    if len(values) < 2:
+        raise ValueError(f"one_sample_t_test needs at least two values, got {len(values)}")
+    x = torch.tensor(values, dtype=torch.float64)
+    spread = float(x.var()) / len(values)
+    if spread == 0.0:
+        raise ValueError(f"one_sample_t_test: the values are constant ({values}); t is undefined")
+    diff = float(x.mean()) - float(reference)
+    t = diff / math.sqrt(spread)
+    df = len(values) - 1
+    greater = 1.0 - student_t_cdf(t, df)
+    return {"difference": diff, "t": t, "df": df, "p_two_sided": 2.0 * min(greater, 1.0 - greater),
+            "p_greater": greater, "n": len(values)}
+
+
+def inverse_normal_combination(p_values: list[float], sizes: list[float]) -> dict[str, Any]:
+    """The inverse-normal combination of one-sided p-values of independent stages: Z = sum
+    w_k Phi^-1(1 - p_k) with w_k = sqrt(n_k / sum n), n_k each stage's planned size fixed
+    before its data, and the combined p = 1 - Phi(Z). A p of 0 or 1 is clipped to 1e-15 from it."""
+    if len(p_values) != len(sizes) or not p_values:
+        raise ValueError(f"inverse_normal_combination: {len(p_values)} p-values for "
+                         f"{len(sizes)} stage sizes")
+    bad = [p for p in p_values if not 0.0 <= p <= 1.0]
+    if bad:
+        raise ValueError(f"inverse_normal_combination: p-values {bad} are outside [0, 1]")
+    if any(not n > 0 for n in sizes):
+        raise ValueError(f"inverse_normal_combination: stage sizes {sizes} must be positive")
+    normal = statistics.NormalDist()
+    weights = [math.sqrt(n / sum(sizes)) for n in sizes]
+    z = [normal.inv_cdf(1.0 - min(max(p, 1e-15), 1.0 - 1e-15)) for p in p_values]
+    combined = sum(w * zk for w, zk in zip(weights, z))
+    return {"z": combined, "p": 1.0 - normal.cdf(combined), "weights": weights, "stage_z": z}
 
 
 def rank_sum_test(a: list[float], b: list[float],

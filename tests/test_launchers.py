@@ -320,3 +320,75 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
                              capture_output=True, text=True, timeout=300)
     assert refused.returncode != 0 and "reads no neighbour window" in refused.stderr
     assert str(ddpg) in refused.stderr and not (tmp_path / "refused.json").exists()
+
+
+def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_path):
+    """launch/two_stage_test.py on the margin study's stage 1 and the same seeds relabelled as a
+    second stage: each stage's p is Welch's (or the one-sample test against apf_tight), the
+    combined p the inverse-normal rule; a seed in two stages, a baseline that differs between the
+    stages and sizes that do not match the stages are refused."""
+    import json
+    import math
+    from pathlib import Path
+
+    from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test, welch_test
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "two_stage_test.py"
+    stage1 = root / "results/recipes/m6_margin25.json"
+    payload = json.loads(stage1.read_text())
+    groups = ("bcddpg_c256pp_margin25", "ddpg_margin25")
+    relabelled = {"protocol": payload["protocol"], "metrics": {"apf_tight": payload["metrics"]["apf_tight"]}}
+    for group in groups:
+        for s in range(6):
+            relabelled["metrics"][f"{group}_seed{s + 6}"] = payload["metrics"][f"{group}_seed{s}"]
+    stage2 = tmp_path / "stage2.json"
+    stage2.write_text(json.dumps(relabelled))
+    out = tmp_path / "combined.json"
+
+    def run(*args, out=out):
+        return subprocess.run([sys.executable, str(script), str(out), *map(str, args)],
+                              capture_output=True, text=True, timeout=120)
+
+    result = run("--stage", stage1, "--stage", stage2, "--sizes", 6, 6, "--compare", *groups,
+                 "--against", groups[0], "apf_tight")
+    assert result.returncode == 0, result.stderr[-3000:]
+    tests = json.loads(out.read_text())["tests"]
+
+    def f1(label, m):
+        return payload["metrics"][label][m]["F1_arrival_rate"]["mean"]
+
+    for m in ("5", "6", "10"):
+        a = [f1(f"{groups[0]}_seed{s}", m) for s in range(6)]
+        b = [f1(f"{groups[1]}_seed{s}", m) for s in range(6)]
+        for name, stage_p in ((f"{groups[0]} vs {groups[1]}", welch_test(a, b)["p_greater"]),
+                              (f"{groups[0]} above apf_tight",
+                               one_sample_t_test(a, f1("apf_tight", m))["p_greater"])):
+            entry = tests[name]["per_m"][m]
+            assert [s["p_greater"] for s in entry["stages"]] == pytest.approx([stage_p] * 2)
+            expected = inverse_normal_combination([stage_p, stage_p], [6, 6])
+            assert entry["p"] == pytest.approx(expected["p"])
+            assert entry["z"] == pytest.approx(math.sqrt(2) * expected["stage_z"][0])
+        holds = all(v["p"] < 0.05 for v in tests[f"{groups[0]} vs {groups[1]}"]["per_m"].values())
+        assert tests[f"{groups[0]} vs {groups[1]}"]["holds_at_every_m"] == holds
+    assert "holds at every M" in result.stdout
+
+    refused = run("--stage", stage1, "--stage", stage1, "--sizes", 6, 6, "--compare", *groups,
+                  out=tmp_path / "no.json")
+    assert refused.returncode != 0 and "the stages must hold different seeds" in refused.stderr
+    relabelled["metrics"]["apf_tight"] = json.loads(json.dumps(payload["metrics"]["apf_tight"]))
+    relabelled["metrics"]["apf_tight"]["6"]["F1_arrival_rate"]["mean"] += 0.01
+    moved = tmp_path / "moved.json"
+    moved.write_text(json.dumps(relabelled))
+    refused = run("--stage", stage1, "--stage", moved, "--sizes", 6, 6, "--against", groups[0],
+                  "apf_tight", out=tmp_path / "no.json")
+    assert refused.returncode != 0 and "differs between the stages" in refused.stderr
+    refused = run("--stage", stage1, "--stage", stage2, "--sizes", 6, "--compare", *groups,
+                  out=tmp_path / "no.json")
+    assert refused.returncode != 0 and "one planned size per --stage" in refused.stderr
+    relabelled["protocol"] = {**payload["protocol"], "episodes": 100}
+    moved.write_text(json.dumps(relabelled))
+    refused = run("--stage", stage1, "--stage", moved, "--sizes", 6, 6, "--compare", *groups,
+                  out=tmp_path / "no.json")
+    assert refused.returncode != 0 and "protocol" in refused.stderr
+    assert not (tmp_path / "no.json").exists()

@@ -1,5 +1,6 @@
 import json
 import math
+import statistics
 
 import pytest
 import torch
@@ -12,6 +13,8 @@ from flock_torchrl.metrics import (
     aggregate,
     collision_causes,
     evaluate_metrics,
+    inverse_normal_combination,
+    one_sample_t_test,
     per_episode_metrics,
     student_t_quantile,
     summarize,
@@ -233,6 +236,42 @@ def test_welch_test_refuses_too_few_values_and_constant_groups():
         welch_test([0.9], [0.8, 0.7])
     with pytest.raises(ValueError, match="both groups are constant"):
         welch_test([0.9, 0.9], [0.8, 0.8])
+
+
+def test_one_sample_t_test_matches_the_closed_form_of_one_degree_of_freedom_and_scipy():
+    # two values: df = 1, where P(T <= t) = 1/2 + atan(t) / pi
+    result = one_sample_t_test([0.9, 1.0], 0.9)
+    t = 0.05 / (math.sqrt(0.005) / math.sqrt(2))
+    assert result["t"] == pytest.approx(t) and result["df"] == 1
+    assert result["p_greater"] == pytest.approx(0.5 - math.atan(t) / math.pi, rel=1e-9)
+    with pytest.raises(ValueError, match="at least two values, got 1"):
+        one_sample_t_test([0.9], 0.8)
+    with pytest.raises(ValueError, match="constant"):
+        one_sample_t_test([0.9, 0.9], 0.8)
+    stats = pytest.importorskip("scipy.stats")
+    values = [0.927, 0.957, 0.933, 0.961, 0.978, 0.967]
+    reference = stats.ttest_1samp(values, 0.944, alternative="greater")
+    assert one_sample_t_test(values, 0.944)["p_greater"] == pytest.approx(
+        float(reference.pvalue), rel=1e-7)
+
+
+def test_inverse_normal_combination_of_two_equal_stages():
+    # z = Phi^-1(0.9) in both stages, weights 1/sqrt(2): Z = sqrt(2) z
+    z = statistics.NormalDist().inv_cdf(0.9)
+    result = inverse_normal_combination([0.1, 0.1], [6, 6])
+    assert result["z"] == pytest.approx(math.sqrt(2) * z)
+    assert result["p"] == pytest.approx(1 - statistics.NormalDist().cdf(math.sqrt(2) * z))
+    assert result["p"] < 0.05 < 0.1
+    # weights from the planned sizes: a stage four times as large weighs twice as much
+    assert inverse_normal_combination([0.5, 0.2], [1, 4])["weights"] == pytest.approx(
+        [math.sqrt(0.2), math.sqrt(0.8)])
+    assert inverse_normal_combination([0.5, 0.5], [3, 3])["p"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match=r"p-values \[1.5\] are outside"):
+        inverse_normal_combination([0.1, 1.5], [6, 6])
+    with pytest.raises(ValueError, match="2 p-values for 1 stage sizes"):
+        inverse_normal_combination([0.1, 0.2], [6])
+    with pytest.raises(ValueError, match=r"stage sizes \[6, 0\] must be positive"):
+        inverse_normal_combination([0.1, 0.2], [6, 0])
 
 
 def test_rank_sum_test_matches_scipy_exact_mann_whitney():
