@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_seed6=results/recipes/bcddpg_c256pp_margin25_seed6_best.pt','bcddpg_c256pp_margin25_seed7=results/recipes/bcddpg_c256pp_margin25_seed7_best.pt',apf_tight]
+- save_trajectories=false
