@@ -1,0 +1,2 @@
+- policies=['ddpg_margin25_seed6=results/recipes/ddpg_margin25_seed6_best.pt','ddpg_margin25_seed7=results/recipes/ddpg_margin25_seed7_best.pt',apf_tight]
+- save_trajectories=false
