@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_seed8=results/recipes/bcddpg_c256pp_margin25_seed8_best.pt','bcddpg_c256pp_margin25_seed9=results/recipes/bcddpg_c256pp_margin25_seed9_best.pt',apf_tight]
+- save_trajectories=false
