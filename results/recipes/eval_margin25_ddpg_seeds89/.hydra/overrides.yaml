@@ -1,0 +1,2 @@
+- policies=['ddpg_margin25_seed8=results/recipes/ddpg_margin25_seed8_best.pt','ddpg_margin25_seed9=results/recipes/ddpg_margin25_seed9_best.pt',apf_tight]
+- save_trajectories=false
