@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_seed10=results/recipes/bcddpg_c256pp_margin25_seed10_best.pt','bcddpg_c256pp_margin25_seed11=results/recipes/bcddpg_c256pp_margin25_seed11_best.pt',apf_tight]
+- save_trajectories=false
