@@ -1,0 +1,2 @@
+- policies=['ddpg_margin25_seed10=results/recipes/ddpg_margin25_seed10_best.pt','ddpg_margin25_seed11=results/recipes/ddpg_margin25_seed11_best.pt',apf_tight]
+- save_trajectories=false
