@@ -72,6 +72,17 @@ def seed_groups(results: dict[str, dict[str, dict]]) -> dict[str, list[str]]:
     return groups
 
 
+PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
+
+
+def eval_protocol(payload: dict) -> dict:
+    """The protocol of a flock-eval metrics.json (its config's layout seed, episodes, N, obstacle
+    counts and task) or of a file merged from such runs (its "protocol")."""
+    if "protocol" in payload:
+        return payload["protocol"]
+    return {k: payload["config"].get(k) for k in PROTOCOL_KEYS}
+
+
 def compare_seed_groups(results: dict[str, dict[str, dict]], name_a: str, name_b: str,
                         metrics: tuple[str, ...] = METRIC_NAMES) -> dict[str, dict[str, dict]]:
     """Per M and metric, Welch's t-test of the per-seed means of policy `name_a` against

@@ -20,19 +20,17 @@ import json
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.report import compare_seed_groups, over_seeds
-
-PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
+from flock_torchrl.report import compare_seed_groups, eval_protocol, over_seeds
 
 
 def merge(paths: list[Path], drop: tuple[str, ...] = ()) -> dict:
     """The protocol, every policy's per-M metrics and the over-seeds summary of `paths`, without
     the labels in `drop`."""
     payloads = [json.loads(path.read_text()) for path in paths]
-    protocol = _protocol(payloads[0])
+    protocol = eval_protocol(payloads[0])
     results: dict = {}
     for path, payload in zip(paths, payloads):
-        other = _protocol(payload)
+        other = eval_protocol(payload)
         if other != protocol:
             raise SystemExit(f"{path}: protocol {other} differs from {paths[0]}'s {protocol}")
         for label, per_m in payload["metrics"].items():
@@ -45,12 +43,6 @@ def merge(paths: list[Path], drop: tuple[str, ...] = ()) -> dict:
         raise SystemExit(f"--drop {missing}: no such policy label; labels: {sorted(results)}")
     results = {label: per_m for label, per_m in results.items() if label not in drop}
     return {"protocol": protocol, "metrics": results, "over_seeds": over_seeds(results)}
-
-
-def _protocol(payload: dict) -> dict:
-    if "protocol" in payload:  # an earlier merge
-        return payload["protocol"]
-    return {k: payload["config"].get(k) for k in PROTOCOL_KEYS}
 
 
 def main() -> None:

@@ -1,7 +1,8 @@
-"""A test of seed groups run in stages: each stage's one-sided p-values, combined by the inverse-normal rule.
+"""Seed groups tested in stages: each stage's one-sided p, combined by the inverse-normal rule.
 
-    python launch/two_stage_test.py OUT.json --stage S1.json --stage S2.json [...] --sizes N1 N2 [...]
-        [--compare A B] [--against A POLICY] [--metric F1_arrival_rate] [--alpha 0.05]
+    python launch/two_stage_test.py OUT.json --stage S1.json --stage S2.json [...]
+        --sizes N1 N2 [...] [--compare A B] [--against A POLICY] [--metric F1_arrival_rate]
+        [--alpha 0.05]
 
 S_k.json: a flock-eval metrics.json or a launch/merge_seed_reports.py output holding stage k's
 seeds (labels `<name>_seed<k>`); all stages must share the protocol, and no seed label may be in
@@ -21,15 +22,7 @@ from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
 from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test, welch_test
-from flock_torchrl.report import seed_groups
-
-PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
-
-
-def _protocol(payload: dict) -> dict:
-    if "protocol" in payload:
-        return payload["protocol"]
-    return {k: payload["config"].get(k) for k in PROTOCOL_KEYS}
+from flock_torchrl.report import eval_protocol, seed_groups
 
 
 def _group_means(results: dict, name: str, metric: str, where: str) -> dict[str, list[float]]:
@@ -58,11 +51,11 @@ def stage_p_values(results: dict, kind: str, a: str, b: str, metric: str,
 def two_stage(stages: list[dict], sizes: list[float], tests: list[tuple[str, str, str]],
               metric: str, alpha: float, names: list[str]) -> dict:
     """Every test of `tests` ((kind, A, B)) per stage and combined; see the module docstring."""
-    protocol = _protocol(stages[0])
+    protocol = eval_protocol(stages[0])
     for name, payload in zip(names, stages):
-        if _protocol(payload) != protocol:
-            raise SystemExit(f"{name}: protocol {_protocol(payload)} differs from {names[0]}'s "
-                             f"{protocol}")
+        if eval_protocol(payload) != protocol:
+            raise SystemExit(f"{name}: protocol {eval_protocol(payload)} differs from "
+                             f"{names[0]}'s {protocol}")
     out = {}
     for kind, a, b in tests:
         groups = [a, b] if kind == "compare" else [a]

@@ -338,7 +338,8 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
     stage1 = root / "results/recipes/m6_margin25.json"
     payload = json.loads(stage1.read_text())
     groups = ("bcddpg_c256pp_margin25", "ddpg_margin25")
-    relabelled = {"protocol": payload["protocol"], "metrics": {"apf_tight": payload["metrics"]["apf_tight"]}}
+    relabelled = {"protocol": payload["protocol"],
+                  "metrics": {"apf_tight": payload["metrics"]["apf_tight"]}}
     for group in groups:
         for s in range(6):
             relabelled["metrics"][f"{group}_seed{s + 6}"] = payload["metrics"][f"{group}_seed{s}"]
