@@ -21,8 +21,8 @@ import json
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test, welch_test
-from flock_torchrl.report import eval_protocol, seed_groups
+from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test
+from flock_torchrl.report import compare_seed_groups, eval_protocol, seed_groups
 
 
 def _group_means(results: dict, name: str, metric: str, where: str) -> dict[str, list[float]]:
@@ -38,10 +38,14 @@ def stage_p_values(results: dict, kind: str, a: str, b: str, metric: str,
                    where: str) -> dict[str, dict]:
     """Per M, the stage's one-sided test of group `a` above `b` (a group for kind "compare",
     a fixed policy label for kind "against")."""
-    means_a = _group_means(results, a, metric, where)
     if kind == "compare":
-        means_b = _group_means(results, b, metric, where)
-        return {m: welch_test(means_a[m], means_b[m]) for m in means_a}
+        per_m = compare_seed_groups(results, a, b, metrics=(metric,))
+        untested = [m for m, tests in per_m.items() if metric not in tests]
+        if untested:
+            raise SystemExit(f"{where}: {metric} of {a!r} against {b!r} has no test at M = "
+                             f"{untested} (a missing value, or both groups constant)")
+        return {m: tests[metric] for m, tests in per_m.items()}
+    means_a = _group_means(results, a, metric, where)
     if b not in results:
         raise SystemExit(f"{where}: no policy {b!r}; labels: {sorted(results)}")
     return {m: {**one_sample_t_test(means_a[m], float(results[b][m][metric]["mean"])),

@@ -359,7 +359,8 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
     def f1(label, m):
         return payload["metrics"][label][m]["F1_arrival_rate"]["mean"]
 
-    for m in ("5", "6", "10"):
+    expected_holds = {name: True for name in tests}
+    for m in ("5", "6", "7", "8", "9", "10"):
         a = [f1(f"{groups[0]}_seed{s}", m) for s in range(6)]
         b = [f1(f"{groups[1]}_seed{s}", m) for s in range(6)]
         for name, stage_p in ((f"{groups[0]} vs {groups[1]}", welch_test(a, b)["p_greater"]),
@@ -370,8 +371,9 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
             expected = inverse_normal_combination([stage_p, stage_p], [6, 6])
             assert entry["p"] == pytest.approx(expected["p"])
             assert entry["z"] == pytest.approx(math.sqrt(2) * expected["stage_z"][0])
-        holds = all(v["p"] < 0.05 for v in tests[f"{groups[0]} vs {groups[1]}"]["per_m"].values())
-        assert tests[f"{groups[0]} vs {groups[1]}"]["holds_at_every_m"] == holds
+            expected_holds[name] &= expected["p"] < 0.05
+    assert {name: test["holds_at_every_m"] for name, test in tests.items()} == expected_holds
+    assert set(expected_holds.values()) == {True, False}  # both outcomes exercised
     assert "holds at every M" in result.stdout
 
     refused = run("--stage", stage1, "--stage", stage1, "--sizes", 6, 6, "--compare", *groups,

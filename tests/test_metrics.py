@@ -261,7 +261,7 @@ def test_inverse_normal_combination_of_two_equal_stages():
     result = inverse_normal_combination([0.1, 0.1], [6, 6])
     assert result["z"] == pytest.approx(math.sqrt(2) * z)
     assert result["p"] == pytest.approx(1 - statistics.NormalDist().cdf(math.sqrt(2) * z))
-    assert result["p"] < 0.05 < 0.1
+    assert result["p"] < 0.05  # two stages of p 0.1 each combine below 0.05
     # weights from the planned sizes: a stage four times as large weighs twice as much
     assert inverse_normal_combination([0.5, 0.2], [1, 4])["weights"] == pytest.approx(
         [math.sqrt(0.2), math.sqrt(0.8)])
