@@ -18,7 +18,6 @@ Conventions shared by all metrics:
 
 from __future__ import annotations
 
-import itertools
 import math
 import statistics
 from typing import Any
@@ -309,42 +308,63 @@ def inverse_normal_combination(p_values: list[float], sizes: list[float]) -> dic
     return {"z": combined, "p": 1.0 - normal.cdf(combined), "weights": weights, "stage_z": z}
 
 
-def rank_sum_test(a: list[float], b: list[float],
-                  max_enumerated: int = 2_000_000) -> dict[str, float | int]:
+def rank_sum_test(a: list[float], b: list[float]) -> dict[str, float | int]:
     """Wilcoxon-Mann-Whitney test of a against b: U of a (pairs a > b, ties a half), the
     two-sided p (twice the smaller one-sided p) and the one-sided p of a tending to be
-    smaller (`p_less`) and larger (`p_greater`), by the exact permutation
-    distribution of the rank sum (midranks, so ties and infinities count right). Groups with
-    more than `max_enumerated` splits are refused rather than approximated."""
+    smaller (`p_less`) and larger (`p_greater`), by the exact permutation distribution of the
+    rank sum (midranks, so ties and infinities count right), counted by dynamic programming
+    over the doubled midranks, which are integers: exact for groups of any size."""
     if not a or not b:
         raise ValueError(f"rank_sum_test needs values in both groups, got {len(a)} and {len(b)}")
     values = [float(v) for v in (*a, *b)]
     if any(math.isnan(v) for v in values):
         raise ValueError(f"rank_sum_test: NaN among {values}")
-    splits = math.comb(len(values), len(a))
-    if splits > max_enumerated:
-        raise ValueError(f"rank_sum_test: {len(a)} + {len(b)} values make {splits} splits, "
-                         f"more than max_enumerated={max_enumerated}")
     order = sorted(range(len(values)), key=values.__getitem__)
-    ranks = [0.0] * len(values)
+    doubled_ranks = [0] * len(values)
     start = 0
     while start < len(order):
         end = start
         while end + 1 < len(order) and values[order[end + 1]] == values[order[start]]:
             end += 1
         for k in range(start, end + 1):
-            ranks[order[k]] = (start + end) / 2 + 1
+            doubled_ranks[order[k]] = start + end + 2
         start = end + 1
-    observed = sum(ranks[: len(a)])
-    u = observed - len(a) * (len(a) + 1) / 2
-    lower = upper = 0
-    for chosen in itertools.combinations(ranks, len(a)):
-        total = sum(chosen)
-        lower += total <= observed + 1e-9
-        upper += total >= observed - 1e-9
-    p_less, p_greater = lower / splits, upper / splits
+    observed = sum(doubled_ranks[: len(a)])
+    # ways[k][s]: subsets of k of the ranks seen so far whose doubled rank sum is s
+    ways = [[0] * (sum(doubled_ranks) + 1) for _ in range(len(a) + 1)]
+    ways[0][0] = 1
+    for rank in doubled_ranks:
+        for k in range(len(a), 0, -1):
+            row, below = ways[k], ways[k - 1]
+            for total in range(len(row) - 1, rank - 1, -1):
+                row[total] += below[total - rank]
+    splits = math.comb(len(values), len(a))
+    p_less = sum(ways[len(a)][: observed + 1]) / splits
+    p_greater = sum(ways[len(a)][observed:]) / splits
+    u = observed / 2 - len(a) * (len(a) + 1) / 2
     return {"u": u, "p_two_sided": min(1.0, 2.0 * min(p_less, p_greater)), "p_less": p_less,
             "p_greater": p_greater, "n_a": len(a), "n_b": len(b)}
+
+
+def fisher_exact_test(events_a: int, n_a: int, events_b: int, n_b: int) -> dict[str, float | int]:
+    """Fisher's exact test of two proportions, events_a of n_a against events_b of n_b, from the
+    hypergeometric distribution of group a's events given the total: the one-sided p of a's
+    proportion being smaller (`p_less`) and larger (`p_greater`), and the two-sided p (the
+    tables no more probable than the observed one, as scipy's `fisher_exact`)."""
+    for name, events, size in (("a", events_a, n_a), ("b", events_b, n_b)):
+        if not (isinstance(events, int) and isinstance(size, int) and 0 <= events <= size
+                and size > 0):
+            raise ValueError(f"fisher_exact_test: group {name} has {events!r} events of "
+                             f"{size!r}; need integers 0 <= events <= size, size > 0")
+    total = events_a + events_b
+    low, high = max(0, total - n_b), min(n_a, total)
+    weight = {k: math.comb(n_a, k) * math.comb(n_b, total - k) for k in range(low, high + 1)}
+    norm = math.comb(n_a + n_b, total)
+    observed = weight[events_a]
+    return {"p_less": sum(w for k, w in weight.items() if k <= events_a) / norm,
+            "p_greater": sum(w for k, w in weight.items() if k >= events_a) / norm,
+            "p_two_sided": sum(w for w in weight.values() if w <= observed) / norm,
+            "events_a": events_a, "n_a": n_a, "events_b": events_b, "n_b": n_b}
 
 
 def student_t_quantile(p: float, df: float) -> float:

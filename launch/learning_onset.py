@@ -1,7 +1,7 @@
 """When training runs start to arrive, and the slow phase before it, from their periodic evaluations.
 
     python launch/learning_onset.py OUT.json LABEL=RUN_DIR [...] [--threshold 0.1] [--slow 0.1]
-        [--horizon FRAMES] [--compare A B]
+        [--horizon FRAMES] [--late-by FRAMES] [--compare A B]
 
 For each run: its onset, the first periodic evaluation of the online actor (`eval_online/`,
 else `eval/`) whose F1 reaches `--threshold`; the evaluations before it whose F8 (speed over
@@ -12,7 +12,10 @@ so that runs stopped there compare with longer ones. Labels `<name>_seed<k>` for
 `--compare A B` (repeatable) adds the exact Wilcoxon-Mann-Whitney test of group A's onsets
 against B's, a censored run counting as later than any onset: `p_less` is the one-sided p of A
 starting earlier. A censored run whose last evaluation comes before an onset of the other group
-cannot be ordered, and is refused.
+cannot be ordered, and is refused. `--late-by F` counts a run *late* when it has no onset at or
+before frame F (a run censored before F is refused), gives each group's late count, and adds to
+each comparison Fisher's exact test of the late counts: `late.p_less` is the one-sided p of A
+having fewer late runs.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import statistics
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.metrics import rank_sum_test
+from flock_torchrl.metrics import fisher_exact_test, rank_sum_test
 from flock_torchrl.report import SEED_LABEL
 
 
@@ -75,7 +78,14 @@ def group_name(label: str) -> str:
     return match["name"] if match else label
 
 
-def compare(runs: dict[str, dict], name_a: str, name_b: str) -> dict:
+def is_late(run: dict, late_by: int) -> bool:
+    if run["onset_frame"] is None and run["last_frame"] < late_by:
+        raise SystemExit(f"--late-by {late_by}: {run['label']} never arrived but stopped at "
+                         f"{run['last_frame']} frames, before it")
+    return run["onset_frame"] is None or run["onset_frame"] > late_by
+
+
+def compare(runs: dict[str, dict], name_a: str, name_b: str, late_by: int | None = None) -> dict:
     groups = {name: {label: run for label, run in runs.items() if group_name(label) == name}
               for name in (name_a, name_b)}
     for name, members in groups.items():
@@ -93,11 +103,17 @@ def compare(runs: dict[str, dict], name_a: str, name_b: str) -> dict:
         return [math.inf if run["onset_frame"] is None else run["onset_frame"]
                 for run in members.values()]
 
-    return {"a": name_a, "b": name_b, **rank_sum_test(values(groups[name_a]),
-                                                      values(groups[name_b]))}
+    result = {"a": name_a, "b": name_b, **rank_sum_test(values(groups[name_a]),
+                                                        values(groups[name_b]))}
+    if late_by is not None:
+        late = [sum(is_late(run, late_by) for run in groups[name].values())
+                for name in (name_a, name_b)]
+        result["late"] = fisher_exact_test(late[0], len(groups[name_a]),
+                                           late[1], len(groups[name_b]))
+    return result
 
 
-def summary(runs: dict[str, dict]) -> dict[str, dict]:
+def summary(runs: dict[str, dict], late_by: int | None = None) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for label, run in runs.items():
         out.setdefault(group_name(label), {"labels": []})["labels"].append(label)
@@ -110,6 +126,8 @@ def summary(runs: dict[str, dict]) -> dict[str, dict]:
                      onset_frames=started,
                      with_slow_phase=sum((run["slow_evaluations"] or 0) > 0 for run in members),
                      without_speed_logs=sum(run["slow_evaluations"] is None for run in members))
+        if late_by is not None:
+            group["late"] = sum(is_late(run, late_by) for run in members)
     return out
 
 
@@ -120,6 +138,7 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=0.1)
     parser.add_argument("--slow", type=float, default=0.1)
     parser.add_argument("--horizon", type=int, default=None)
+    parser.add_argument("--late-by", type=int, default=None)
     parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"))
     args = parser.parse_args()
     if not 0.0 < args.threshold <= 1.0:
@@ -128,6 +147,10 @@ def main() -> None:
         raise SystemExit(f"--slow {args.slow} must be in (0, 1]")
     if args.horizon is not None and args.horizon <= 0:
         raise SystemExit(f"--horizon {args.horizon} must be a positive frame count")
+    if args.late_by is not None and args.late_by <= 0:
+        raise SystemExit(f"--late-by {args.late_by} must be a positive frame count")
+    if None not in (args.late_by, args.horizon) and args.late_by > args.horizon:
+        raise SystemExit(f"--late-by {args.late_by} is past --horizon {args.horizon}")
     pairs = [arg.partition("=") for arg in args.runs]
     bad = [arg for arg, (label, sep, run) in zip(args.runs, pairs) if not (label and sep and run)]
     if bad:
@@ -141,9 +164,9 @@ def main() -> None:
     runs = {label: {"label": label, **onset(Path(run), args.threshold, args.slow, args.horizon)}
             for label, _, run in pairs}
     payload = {"threshold": args.threshold, "slow": args.slow, "horizon": args.horizon,
-               "runs": runs,
-               "groups": summary(runs),
-               "comparisons": [compare(runs, a, b) for a, b in args.compare]}
+               "late_by": args.late_by, "runs": runs,
+               "groups": summary(runs, args.late_by),
+               "comparisons": [compare(runs, a, b, args.late_by) for a, b in args.compare]}
     write_json_atomic(args.out, payload)
     for label, run in runs.items():
         start = "never" if run["onset_frame"] is None else f"{run['onset_frame'] / 1e6:.2f}M"
@@ -155,6 +178,11 @@ def main() -> None:
     for result in payload["comparisons"]:
         print(f"{result['a']} against {result['b']}: U {result['u']:.1f}, p two-sided "
               f"{result['p_two_sided']:.3f}, p({result['a']} earlier) {result['p_less']:.3f}")
+        if "late" in result:
+            late = result["late"]
+            print(f"  late after {args.late_by} frames: {late['events_a']} of {late['n_a']} "
+                  f"against {late['events_b']} of {late['n_b']}, Fisher's p({result['a']} fewer)"
+                  f" {late['p_less']:.4f}")
     print(f"wrote {args.out}")
 
 

@@ -183,7 +183,7 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     import shutil
     from pathlib import Path
 
-    from flock_torchrl.metrics import rank_sum_test
+    from flock_torchrl.metrics import fisher_exact_test, rank_sum_test
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "learning_onset.py"
@@ -211,6 +211,25 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
                      else expected[f"{name}_seed{s}"] for s in range(6)] for name in ("pp", "ddpg")}
     comparison = payload["comparisons"][0]
     assert comparison["p_less"] == rank_sum_test(onsets["pp"], onsets["ddpg"])["p_less"]
+    assert "late" not in comparison and "late" not in payload["groups"]["pp"]
+    # late by 0.61M frames: DDPG seeds 1 (onset 0.80M) and 5 (none), no penalty seed
+    late = subprocess.run([sys.executable, str(script), str(out), "--late-by", "610000",
+                           *[f"{label}={run}" for label, run in labels.items()],
+                           "--compare", "pp", "ddpg"], capture_output=True, text=True,
+                          timeout=120)
+    assert late.returncode == 0, late.stderr[-3000:]
+    late_payload = json.loads(out.read_text())
+    late_runs = {name: sum(onsets[name][s] > 610_000 for s in range(6)) for name in onsets}
+    assert late_runs == {"pp": 0, "ddpg": 2}
+    assert {name: late_payload["groups"][name]["late"] for name in onsets} == late_runs
+    assert late_payload["comparisons"][0]["late"] == fisher_exact_test(0, 6, 2, 6)
+    for extra, message in ((["--late-by", "0"], "--late-by 0 must be a positive frame count"),
+                           (["--late-by", "400000", "--horizon", "350000"],
+                            "--late-by 400000 is past --horizon 350000")):
+        wrong = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), *extra,
+                                f"pp_seed0={labels['pp_seed0']}"], capture_output=True,
+                               text=True, timeout=120)
+        assert wrong.returncode != 0 and message in wrong.stderr
     early = subprocess.run([sys.executable, str(script), str(out), "--horizon", "350000",
                             *[f"{label}={run}" for label, run in labels.items()]],
                            capture_output=True, text=True, timeout=120)
@@ -234,6 +253,11 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
                               "--compare", "pp", "ddpg"], capture_output=True, text=True,
                              timeout=120)
     assert refused.returncode != 0 and "ddpg_seed5 never arrived but stopped at" in refused.stderr
+    refused_late = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
+                                   f"ddpg_seed5={cut}", "--late-by", "610000"],
+                                  capture_output=True, text=True, timeout=120)
+    assert refused_late.returncode != 0 and (
+        "--late-by 610000: ddpg_seed5 never arrived but stopped at" in refused_late.stderr)
     assert not (tmp_path / "no.json").exists()
     bad = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), "pp_seed0"],
                          capture_output=True, text=True, timeout=120)

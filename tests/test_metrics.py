@@ -13,6 +13,7 @@ from flock_torchrl.metrics import (
     aggregate,
     collision_causes,
     evaluate_metrics,
+    fisher_exact_test,
     inverse_normal_combination,
     one_sample_t_test,
     per_episode_metrics,
@@ -296,8 +297,62 @@ def test_rank_sum_test_counts_ties_and_infinities_by_midranks():
         rank_sum_test([], [1.0])
     with pytest.raises(ValueError, match="NaN among"):
         rank_sum_test([math.nan], [1.0])
-    with pytest.raises(ValueError, match="make 184756 splits, more than max_enumerated=1000"):
-        rank_sum_test(list(range(10)), list(range(10)), max_enumerated=1000)
+
+
+def test_rank_sum_test_counts_every_split_of_large_groups_with_ties():
+    """12 + 12 values, 2704156 splits, ties and infinities among them: the dynamic programme
+    gives the p of enumerating every split by brute force, and scipy's exact test without ties."""
+    import itertools
+
+    a = [150528.0, 200704.0, 250880.0, 250880.0, 301056.0, 351232.0, 351232.0, 351232.0,
+         401408.0, 451584.0, 501760.0, math.inf]
+    b = [250880.0, 301056.0, 401408.0, 451584.0, 451584.0, 551936.0, math.inf, math.inf,
+         math.inf, 351232.0, 602112.0, math.inf]
+    result = rank_sum_test(a, b)
+    values = a + b
+    ranks = {v: sum(w < v for w in values) + (sum(w == v for w in values) + 1) / 2 for v in values}
+    observed = sum(ranks[v] for v in a)
+    lower = upper = splits = 0
+    for chosen in itertools.combinations([ranks[v] for v in values], len(a)):
+        total = sum(chosen)
+        lower += total <= observed + 1e-9
+        upper += total >= observed - 1e-9
+        splits += 1
+    assert splits == math.comb(24, 12)
+    assert result["p_less"] == pytest.approx(lower / splits, rel=1e-12)
+    assert result["p_greater"] == pytest.approx(upper / splits, rel=1e-12)
+    stats = pytest.importorskip("scipy.stats")
+    a, b = [float(k) for k in range(0, 24, 2)], [float(k) + 3.5 for k in range(0, 24, 2)]
+    reference = stats.mannwhitneyu(a, b, method="exact", alternative="less")
+    assert rank_sum_test(a, b)["p_less"] == pytest.approx(float(reference.pvalue), rel=1e-10)
+
+
+def test_fisher_exact_test_sums_the_hypergeometric_tables():
+    # 0 of 10 against 3 of 10: the one table with a's count <= 0 has C(10,0) C(10,3) / C(20,3)
+    result = fisher_exact_test(0, 10, 3, 10)
+    assert result["p_less"] == pytest.approx(math.comb(10, 3) / math.comb(20, 3))
+    assert result["p_greater"] == 1.0
+    # both groups alike: each one-sided p includes the observed table, so both exceed 1/2
+    even = fisher_exact_test(2, 6, 2, 6)
+    assert even["p_less"] > 0.5 and even["p_greater"] > 0.5 and even["p_two_sided"] == 1.0
+    for bad, message in (((-1, 5, 0, 5), "group a has -1 events of 5"),
+                         ((3, 2, 0, 5), "group a has 3 events of 2"),
+                         ((0, 5, 1, 0), "group b has 1 events of 0"),
+                         ((0, 5, 1.0, 5), "group b has 1.0 events of 5")):
+        with pytest.raises(ValueError, match=message):
+            fisher_exact_test(*bad)
+
+
+def test_fisher_exact_test_matches_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for table in ((4, 36, 14, 36), (1, 12, 5, 12), (0, 10, 3, 10), (7, 9, 2, 11), (3, 8, 3, 8)):
+        events_a, n_a, events_b, n_b = table
+        result = fisher_exact_test(*table)
+        contingency = [[events_a, n_a - events_a], [events_b, n_b - events_b]]
+        for alternative, key in (("less", "p_less"), ("greater", "p_greater"),
+                                 ("two-sided", "p_two_sided")):
+            reference = stats.fisher_exact(contingency, alternative=alternative).pvalue
+            assert result[key] == pytest.approx(float(reference), rel=1e-10), (table, key)
 
 
 # ---------------------------------------------------------------- real environment
