@@ -13,9 +13,9 @@ so that runs stopped there compare with longer ones. Labels `<name>_seed<k>` for
 against B's, a censored run counting as later than any onset: `p_less` is the one-sided p of A
 starting earlier. A censored run whose last evaluation comes before an onset of the other group
 cannot be ordered, and is refused. `--late-by F` counts a run *late* when it has no onset at or
-before frame F (a run censored before F is refused), gives each group's late count, and adds to
-each comparison Fisher's exact test of the late counts: `late.p_less` is the one-sided p of A
-having fewer late runs.
+before frame F (a run that never arrived is refused when it stopped before an evaluation due by
+F), gives each group's late count, and adds to each comparison Fisher's exact test of the late
+counts: `late.p_less` is the one-sided p of A having fewer late runs.
 """
 
 from __future__ import annotations
@@ -59,6 +59,8 @@ def onset(run: Path, threshold: float, slow: float, horizon: int | None = None) 
                           if value > 0), None)
     return {"run": str(run), "scalars": part, "onset_frame": start,
             "onset_minutes": _minutes_at(seconds, start), "last_frame": arrival[-1][0],
+            "evaluation_every": min((b - a for (a, _), (b, _) in zip(arrival, arrival[1:])),
+                                    default=None),
             "slow_evaluations": len(slow_frames) if speed else None,  # None: no F8 logged
             "slow_until_frame": max(slow_frames) if slow_frames else None,
             "lowest_speed_before_onset": min((speed[f] for f in before if f in speed),
@@ -79,9 +81,13 @@ def group_name(label: str) -> str:
 
 
 def is_late(run: dict, late_by: int) -> bool:
-    if run["onset_frame"] is None and run["last_frame"] < late_by:
+    """No onset at or before `late_by`. A run that never arrived counts only if it evaluated
+    up to there: its last evaluation plus its evaluation spacing is past `late_by`."""
+    every = run["evaluation_every"] or 0
+    if run["onset_frame"] is None and run["last_frame"] + every <= late_by:
         raise SystemExit(f"--late-by {late_by}: {run['label']} never arrived but stopped at "
-                         f"{run['last_frame']} frames, before it")
+                         f"{run['last_frame']} frames, before its evaluation due at "
+                         f"{run['last_frame'] + every}")
     return run["onset_frame"] is None or run["onset_frame"] > late_by
 
 

@@ -257,7 +257,27 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
                                    f"ddpg_seed5={cut}", "--late-by", "610000"],
                                   capture_output=True, text=True, timeout=120)
     assert refused_late.returncode != 0 and (
-        "--late-by 610000: ddpg_seed5 never arrived but stopped at" in refused_late.stderr)
+        "--late-by 610000: ddpg_seed5 never arrived but stopped at 150528 frames, before its "
+        "evaluation due at 200704" in refused_late.stderr)
+    # stopped at its evaluation of 602112 frames, the last before 610000: late by 610000, and
+    # not known to be late by 652288, when its next evaluation was due
+    stopped = tmp_path / "ddpg_stopped"
+    shutil.copytree(labels["ddpg_seed5"], stopped)
+    for csv_path in (stopped / "logs/train/scalars").rglob("*.csv"):
+        with csv_path.open() as file:
+            rows = [row for row in csv.reader(file) if row and float(row[0]) <= 610_000]
+        with csv_path.open("w", newline="") as file:
+            csv.writer(file).writerows(rows)
+    kept = subprocess.run([sys.executable, str(script), str(out), f"ddpg_seed5={stopped}",
+                           "--late-by", "610000"], capture_output=True, text=True, timeout=120)
+    assert kept.returncode == 0, kept.stderr[-3000:]
+    kept_run = json.loads(out.read_text())["runs"]["ddpg_seed5"]
+    assert (kept_run["last_frame"], kept_run["evaluation_every"]) == (602112, 50176)
+    assert json.loads(out.read_text())["groups"]["ddpg"]["late"] == 1
+    past = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
+                           f"ddpg_seed5={stopped}", "--late-by", "652288"],
+                          capture_output=True, text=True, timeout=120)
+    assert past.returncode != 0 and "before its evaluation due at 652288" in past.stderr
     assert not (tmp_path / "no.json").exists()
     bad = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), "pp_seed0"],
                          capture_output=True, text=True, timeout=120)
