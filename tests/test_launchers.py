@@ -241,13 +241,16 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     assert sum(run["onset_frame"] is None for run in runs_early.values()) >= 6
     # DDPG seed 5 cut after its first 0.2M frames: whether it would have arrived after the
     # others' onsets is unknown
-    cut = tmp_path / "ddpg_cut"
-    shutil.copytree(labels["ddpg_seed5"], cut)
-    for csv_path in (cut / "logs/train/scalars").rglob("*.csv"):
-        with csv_path.open() as file:
-            rows = [row for row in csv.reader(file) if row and float(row[0]) <= 200_000]
-        with csv_path.open("w", newline="") as file:
-            csv.writer(file).writerows(rows)
+    def copy_logs_up_to(run, folder, last_frame):
+        shutil.copytree(run, folder)
+        for csv_path in (folder / "logs/train/scalars").rglob("*.csv"):
+            with csv_path.open() as file:
+                rows = [row for row in csv.reader(file) if row and float(row[0]) <= last_frame]
+            with csv_path.open("w", newline="") as file:
+                csv.writer(file).writerows(rows)
+        return folder
+
+    cut = copy_logs_up_to(labels["ddpg_seed5"], tmp_path / "ddpg_cut", 200_000)
     refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
                               f"pp_seed0={labels['pp_seed0']}", f"ddpg_seed5={cut}",
                               "--compare", "pp", "ddpg"], capture_output=True, text=True,
@@ -261,13 +264,7 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
         "evaluation due at 200704" in refused_late.stderr)
     # stopped at its evaluation of 602112 frames, the last before 610000: late by 610000, and
     # not known to be late by 652288, when its next evaluation was due
-    stopped = tmp_path / "ddpg_stopped"
-    shutil.copytree(labels["ddpg_seed5"], stopped)
-    for csv_path in (stopped / "logs/train/scalars").rglob("*.csv"):
-        with csv_path.open() as file:
-            rows = [row for row in csv.reader(file) if row and float(row[0]) <= 610_000]
-        with csv_path.open("w", newline="") as file:
-            csv.writer(file).writerows(rows)
+    stopped = copy_logs_up_to(labels["ddpg_seed5"], tmp_path / "ddpg_stopped", 610_000)
     kept = subprocess.run([sys.executable, str(script), str(out), f"ddpg_seed5={stopped}",
                            "--late-by", "610000"], capture_output=True, text=True, timeout=120)
     assert kept.returncode == 0, kept.stderr[-3000:]
