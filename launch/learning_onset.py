@@ -83,11 +83,12 @@ def group_name(label: str) -> str:
 def is_late(run: dict, late_by: int) -> bool:
     """No onset at or before `late_by`. A run that never arrived counts only if it evaluated
     up to there: its last evaluation plus its evaluation spacing is past `late_by`."""
-    every = run["evaluation_every"] or 0
-    if run["onset_frame"] is None and run["last_frame"] + every <= late_by:
+    every = run["evaluation_every"]  # None: a single evaluation, nothing known after it
+    if run["onset_frame"] is None and (run["last_frame"] < late_by if every is None
+                                       else run["last_frame"] + every <= late_by):
+        due = "" if every is None else f", before its evaluation due at {run['last_frame'] + every}"
         raise SystemExit(f"--late-by {late_by}: {run['label']} never arrived but stopped at "
-                         f"{run['last_frame']} frames, before its evaluation due at "
-                         f"{run['last_frame'] + every}")
+                         f"{run['last_frame']} frames{due}")
     return run["onset_frame"] is None or run["onset_frame"] > late_by
 
 
