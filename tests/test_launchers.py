@@ -436,3 +436,63 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
                   out=tmp_path / "no.json")
     assert refused.returncode != 0 and "protocol" in refused.stderr
     assert not (tmp_path / "no.json").exists()
+
+
+def test_late_vs_final_splits_the_evaluated_runs_by_their_onset(tmp_path):
+    """launch/late_vs_final.py on the committed screen onsets and the margin study's stage-1
+    evaluations relabelled as seeds 12-17: the late runs are those of --late-by, seeds without a
+    policy are listed, the test is the rank-sum test of the two groups, and inputs that cannot
+    say which runs were late are refused."""
+    import json
+    from pathlib import Path
+
+    from flock_torchrl.metrics import rank_sum_test
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "late_vs_final.py"
+    onsets = root / "results/recipes/late_onsets_screen.json"
+    payload = json.loads((root / "results/recipes/m6_margin25.json").read_text())
+    policies = {"bcddpg_margin25": "bcddpg_c256pp_margin25", "ddpg_margin25": "ddpg_margin25"}
+    relabelled = {"protocol": payload["protocol"], "metrics": {
+        f"{policy}_seed{s + 12}": payload["metrics"][f"{policy}_seed{s}"]
+        for policy in policies.values() for s in range(6)}}
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps(relabelled))
+    out = tmp_path / "late.json"
+
+    def run(*args, onsets=onsets):
+        return subprocess.run([sys.executable, str(script), str(out), str(onsets), str(metrics),
+                               *args], capture_output=True, text=True, timeout=120)
+
+    result = run(*(arg for a, b in policies.items() for arg in ("--pair", f"{a}={b}")))
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(out.read_text())
+
+    def f1(policy, seed):
+        return relabelled["metrics"][f"{policy}_seed{seed}"]["6"]["F1_arrival_rate"]["mean"]
+
+    # the screen's late runs among seeds 12-17: BCDDPG 17, DDPG 13 and 17
+    expected_late = {"bcddpg_margin25": {17}, "ddpg_margin25": {13, 17}}
+    pooled_late, pooled_on_time = [], []
+    for group, policy in policies.items():
+        entry = report["groups"][group]
+        late = [f1(policy, s) for s in sorted(expected_late[group])]
+        on_time = [f1(policy, s) for s in range(12, 18) if s not in expected_late[group]]
+        assert entry["late"] == {f"{group}_seed{s}": f1(policy, s) for s in expected_late[group]}
+        assert sorted(entry["on_time"].values()) == sorted(on_time)
+        assert entry["not_evaluated"] == sorted(f"{group}_seed{s}" for s in range(18, 24))
+        assert entry["test"] == rank_sum_test(late, on_time)
+        pooled_late += late
+        pooled_on_time += on_time
+    assert report["pooled"]["test"] == rank_sum_test(pooled_late, pooled_on_time)
+    assert "rank-sum p(late lower)" in result.stdout and "not evaluated" in result.stdout
+
+    without_late_by = run("--pair", "bcddpg_margin=x",
+                          onsets=root / "results/recipes/learning_onset_margin25.json")
+    assert without_late_by.returncode != 0 and "--late-by" in without_late_by.stderr
+    unknown = run("--pair", "bcddpg=bcddpg_c256pp_margin25")
+    assert unknown.returncode != 0 and "no runs bcddpg_seed<k>" in unknown.stderr
+    malformed = run("--pair", "bcddpg_margin25")
+    assert malformed.returncode != 0 and "'bcddpg_margin25'" in malformed.stderr
+    no_m = run("--pair", "ddpg_margin25=ddpg_margin25", "--obstacles", "11")
+    assert no_m.returncode != 0 and "no M = 11" in no_m.stderr
