@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_seed12=outputs/train/screen/bcddpg_margin25_seed12/policy_best.pt','ddpg_margin25_seed12=outputs/train/screen/ddpg_margin25_seed12/policy_best.pt',apf_tight]
+- save_trajectories=false
