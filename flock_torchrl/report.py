@@ -15,7 +15,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-from flock_torchrl.metrics import METRIC_LABELS, METRIC_NAMES, summarize, welch_test  # noqa: E402
+from flock_torchrl.metrics import (  # noqa: E402
+    METRIC_LABELS, METRIC_NAMES, one_sample_t_test, summarize, welch_test)
 
 STATUS_MARKERS = {0: ("o", "tab:orange"), 1: ("*", "tab:green"), 2: ("x", "tab:red")}
 
@@ -101,6 +102,30 @@ def compare_seed_groups(results: dict[str, dict[str, dict]], name_a: str, name_b
             if any(math.isnan(v) for v in a + b) or (len(set(a)) == 1 and len(set(b)) == 1):
                 continue  # undefined, or both groups constant: no test
             out[m][metric] = welch_test(a, b)
+    return out
+
+
+def seed_group_above_policy(results: dict[str, dict[str, dict]], name: str, policy: str,
+                            metrics: tuple[str, ...] = METRIC_NAMES) -> dict[str, dict[str, dict]]:
+    """Per M and metric, the one-sample t-test of the per-seed means of policy `name` (labels
+    `<name>_seed<k>`) against the mean of the fixed policy `policy` (a controller evaluated once,
+    such as apf_tight), with that mean as `reference`."""
+    labels = seed_groups(results).get(name, [])
+    if len(labels) < 2:
+        raise ValueError(f"seed_group_above_policy: {name!r} needs at least two seeds, has "
+                         f"{labels}; seed groups: {sorted(seed_groups(results))}")
+    if policy not in results:
+        raise ValueError(f"seed_group_above_policy: no policy {policy!r}; labels: "
+                         f"{sorted(results)}")
+    out: dict[str, dict[str, dict]] = {}
+    for m in results[labels[0]]:
+        out[m] = {}
+        for metric in metrics:
+            values = [_mean_or_nan(results[label][m].get(metric)) for label in labels]
+            reference = _mean_or_nan(results[policy].get(m, {}).get(metric))
+            if any(math.isnan(v) for v in [*values, reference]) or len(set(values)) == 1:
+                continue  # undefined, or the seeds constant: no test
+            out[m][metric] = {**one_sample_t_test(values, reference), "reference": reference}
     return out
 
 

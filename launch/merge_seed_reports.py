@@ -1,6 +1,7 @@
 """Mean and 95 % interval over seeds of the policies of several flock-eval metrics.json files.
 
-    python launch/merge_seed_reports.py OUT.json METRICS.json [...] [--compare A B] [--drop LABEL]
+    python launch/merge_seed_reports.py OUT.json METRICS.json [...] [--compare A B]
+        [--against A POLICY] [--drop LABEL]
 
 METRICS.json: a flock-eval metrics.json, or an OUT.json of this script.
 
@@ -9,8 +10,9 @@ then a seed evaluated in a later run joins the seeds of an earlier one. Labels `
 are grouped as flock-eval groups them (`report.over_seeds`). A label in two files must have the
 same metrics in both (a baseline such as apf_tight evaluated again checks that the layouts were
 the same); otherwise it is refused. `--compare A B` (repeatable) adds, per M and metric, Welch's
-t-test of seed group A against seed group B, each seed's mean one sample; `--drop LABEL`
-(repeatable) leaves a policy out.
+t-test of seed group A against seed group B, each seed's mean one sample; `--against A POLICY`
+(repeatable) the one-sample t-test of seed group A's means against the mean of a fixed policy
+such as apf_tight; `--drop LABEL` (repeatable) leaves a policy out.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import json
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.report import compare_seed_groups, eval_protocol, over_seeds
+from flock_torchrl.report import (compare_seed_groups, eval_protocol, over_seeds,
+                                  seed_group_above_policy)
 
 
 def merge(paths: list[Path], drop: tuple[str, ...] = ()) -> dict:
@@ -51,6 +54,9 @@ def main() -> None:
     parser.add_argument("metrics", type=Path, nargs="+")
     parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"),
                         help="Welch's t-test of seed group A against B (names without _seed<k>)")
+    parser.add_argument("--against", nargs=2, action="append", default=[],
+                        metavar=("A", "POLICY"),
+                        help="one-sample t-test of seed group A against the fixed policy POLICY")
     parser.add_argument("--drop", action="append", default=[], metavar="LABEL",
                         help="leave this policy label out (e.g. a failed seed reported apart)")
     args = parser.parse_args()
@@ -61,11 +67,15 @@ def main() -> None:
     try:
         merged["comparisons"] = {f"{a} vs {b}": compare_seed_groups(merged["metrics"], a, b)
                                  for a, b in args.compare}
+        merged["comparisons"].update({
+            f"{a} above {policy}": seed_group_above_policy(merged["metrics"], a, policy)
+            for a, policy in args.against})
     except ValueError as error:
         parser.error(str(error))
     merged["command"] = ("python launch/merge_seed_reports.py "
                          + " ".join(str(p) for p in [args.out, *args.metrics])
                          + "".join(f" --compare {a} {b}" for a, b in args.compare)
+                         + "".join(f" --against {a} {p}" for a, p in args.against)
                          + "".join(f" --drop {label}" for label in args.drop))
     write_json_atomic(args.out, merged)
     for name, per_m in merged["over_seeds"].items():

@@ -21,35 +21,25 @@ import json
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test
-from flock_torchrl.report import compare_seed_groups, eval_protocol, seed_groups
-
-
-def _group_means(results: dict, name: str, metric: str, where: str) -> dict[str, list[float]]:
-    labels = seed_groups(results).get(name, [])
-    if len(labels) < 2:
-        raise SystemExit(f"{where}: group {name!r} has {len(labels)} seeds, needs 2; groups: "
-                         f"{sorted(seed_groups(results))}")
-    return {m: [float(results[label][m][metric]["mean"]) for label in labels]
-            for m in results[labels[0]]}
+from flock_torchrl.metrics import inverse_normal_combination
+from flock_torchrl.report import (compare_seed_groups, eval_protocol, seed_group_above_policy,
+                                  seed_groups)
 
 
 def stage_p_values(results: dict, kind: str, a: str, b: str, metric: str,
                    where: str) -> dict[str, dict]:
     """Per M, the stage's one-sided test of group `a` above `b` (a group for kind "compare",
     a fixed policy label for kind "against")."""
-    if kind == "compare":
-        per_m = compare_seed_groups(results, a, b, metrics=(metric,))
-        untested = [m for m, tests in per_m.items() if metric not in tests]
-        if untested:
-            raise SystemExit(f"{where}: {metric} of {a!r} against {b!r} has no test at M = "
-                             f"{untested} (a missing value, or both groups constant)")
-        return {m: tests[metric] for m, tests in per_m.items()}
-    means_a = _group_means(results, a, metric, where)
-    if b not in results:
-        raise SystemExit(f"{where}: no policy {b!r}; labels: {sorted(results)}")
-    return {m: {**one_sample_t_test(means_a[m], float(results[b][m][metric]["mean"])),
-                "reference": float(results[b][m][metric]["mean"])} for m in means_a}
+    try:
+        per_m = (compare_seed_groups(results, a, b, metrics=(metric,)) if kind == "compare"
+                 else seed_group_above_policy(results, a, b, metrics=(metric,)))
+    except ValueError as error:
+        raise SystemExit(f"{where}: {error}") from error
+    untested = [m for m, tests in per_m.items() if metric not in tests]
+    if untested:
+        raise SystemExit(f"{where}: {metric} of {a!r} against {b!r} has no test at M = "
+                         f"{untested} (a missing value, or constant seeds)")
+    return {m: tests[metric] for m, tests in per_m.items()}
 
 
 def two_stage(stages: list[dict], sizes: list[float], tests: list[tuple[str, str, str]],

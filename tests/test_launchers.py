@@ -116,6 +116,7 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     from pathlib import Path
 
     from flock_torchrl.evaluate import EvalConfig, evaluate
+    from flock_torchrl.metrics import one_sample_t_test
 
     def run(name, policies, episodes=20):
         cfg = EvalConfig(policies=policies, n_obstacles=[6], episodes=episodes,
@@ -143,9 +144,14 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     base = run("base", ["base_seed0=apf_spread", "base_seed1=olfati_saber", "apf_tight"])
     compared = tmp_path / "compared.json"
     result = subprocess.run([sys.executable, str(script), str(compared), str(out), str(base),
-                             "--compare", "ctl", "base"], capture_output=True, text=True, timeout=120)
+                             "--compare", "ctl", "base", "--against", "ctl", "apf_tight"],
+                            capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
-    test = json.loads(compared.read_text())["comparisons"]["ctl vs base"]["6"]["F1_arrival_rate"]
+    comparisons = json.loads(compared.read_text())["comparisons"]
+    test = comparisons["ctl vs base"]["6"]["F1_arrival_rate"]
+    apf_f1 = per_seed[0]["apf_tight"]["6"]["F1_arrival_rate"]["mean"]
+    assert comparisons["ctl above apf_tight"]["6"]["F1_arrival_rate"] == {
+        **one_sample_t_test(f1, apf_f1), "reference": apf_f1}
     base_f1 = [json.loads((tmp_path / "base/metrics.json").read_text())["metrics"][label]["6"]
                ["F1_arrival_rate"]["mean"] for label in ("base_seed0", "base_seed1")]
     assert test["n_a"] == 3 and test["n_b"] == 2
@@ -155,6 +161,10 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
                               "--compare", "ctl", "apf_tight"], capture_output=True, text=True,
                              timeout=120)
     assert refused.returncode != 0 and "'apf_tight' needs at least two seeds" in refused.stderr
+    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
+                              "--against", "ctl", "apf_loose"], capture_output=True, text=True,
+                             timeout=120)
+    assert refused.returncode != 0 and "no policy 'apf_loose'" in refused.stderr
     dropped = tmp_path / "dropped.json"
     result = subprocess.run([sys.executable, str(script), str(dropped), str(out), "--drop",
                              "ctl_seed2"], capture_output=True, text=True, timeout=120)
