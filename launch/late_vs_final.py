@@ -37,14 +37,16 @@ def late_vs_final(onsets: dict, metrics: dict, pairs: list[tuple[str, str]], obs
                          "were late")
     groups, pooled_late, pooled_on_time = {}, {}, {}
     for onset_group, policy in pairs:
-        runs = {label: run for label, run in onsets["runs"].items()
-                if (match := SEED_LABEL.match(label)) and match["name"] == onset_group}
-        if not runs:
+        if onset_group not in onsets["groups"]:
             raise SystemExit(f"--pair {onset_group}={policy}: no runs {onset_group}_seed<k> in "
                              f"ONSETS.json; groups: {sorted(onsets['groups'])}")
         late, on_time, missing = {}, {}, []
-        for label, run in runs.items():
-            evaluated = f"{policy}_seed{SEED_LABEL.match(label)['seed']}"
+        for label in onsets["groups"][onset_group]["labels"]:
+            run, match = onsets["runs"][label], SEED_LABEL.match(label)
+            if match is None:
+                raise SystemExit(f"--pair {onset_group}={policy}: run {label!r} has no _seed<k> "
+                                 f"to match a policy by")
+            evaluated = f"{policy}_seed{match['seed']}"
             if evaluated not in metrics:
                 missing.append(label)
                 continue
