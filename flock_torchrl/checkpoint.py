@@ -132,6 +132,11 @@ def read_saved_config(path: str | Path) -> dict[str, Any]:
 def restore(experiment: "Experiment", path: str | Path) -> Path:
     """Load the checkpoint at `path` (or the newest of a run folder) into `experiment`."""
     checkpoint_path = find_checkpoint(path)
+    saved = Checkpoint(counters={}).load(checkpoint_path, components=["counters"],
+                                         strict="ignore").values["counters"]
+    if saved.get("restarts", 0) != experiment.counters["restarts"]:
+        # the networks and noise schedule of a later attempt are built for its own seed and frames
+        experiment.start_attempt(saved["restarts"], saved["attempt_start_frames"])
     counters = dict(experiment.counters)
     ck = _checkpoint(experiment, counters, {})
     result = ck.load(checkpoint_path, tensor_load_kwargs=LOAD_KWARGS)

@@ -17,6 +17,7 @@ from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
 TRAINING_SEED_LIMIT = 1_000_000  # evaluation layouts use seeds from here up
+RESTART_SEED_STRIDE = 100_000  # attempt k of a run with seed S trains with seed S + k * stride
 
 
 class TrainConfigError(ValueError):
@@ -73,6 +74,9 @@ class ExperimentConfig:
     max_wall_minutes: float | None = None  # stop earlier once this much training time passed
     stop_after_frames: int | None = None  # end this invocation here; the run stays resumable
     stop_without_arrival_frames: int | None = None  # stop a run no training arrival reached by here
+    restart_without_onset_frames: int | None = None  # new attempt if no evaluation reached onset_f1 by here
+    onset_f1: float = 0.1  # the F1 of a periodic evaluation that counts as the onset of learning
+    max_restarts: int = 1  # attempts after the first, at most
     frames_per_batch: int = 1024  # frames per collection, a multiple of env.num_envs
     updates_per_batch: int = 8  # optimizer updates after each collection
     warmup_frames: int = 4096  # frames collected before the first update
@@ -210,6 +214,8 @@ class TrainConfig:
         if exp.stop_without_arrival_frames is not None and exp.stop_without_arrival_frames < 1:
             raise TrainConfigError(f"experiment.stop_without_arrival_frames="
                                    f"{exp.stop_without_arrival_frames!r} must be >= 1 or null")
+        if exp.restart_without_onset_frames is not None:
+            self._validate_restarts()
         if exp.max_wall_minutes is not None and exp.max_wall_minutes <= 0:
             raise TrainConfigError(f"experiment.max_wall_minutes={exp.max_wall_minutes!r} "
                                    f"must be > 0 or null")
@@ -230,6 +236,28 @@ class TrainConfig:
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise TrainConfigError(f"device={self.device!r} but no CUDA device is available")
         return self
+
+    def _validate_restarts(self) -> None:
+        exp = self.experiment
+        limit = exp.restart_without_onset_frames
+        if not 1 <= limit < exp.total_frames:
+            raise TrainConfigError(f"experiment.restart_without_onset_frames={limit!r} must be "
+                                   f">= 1 and below experiment.total_frames={exp.total_frames}, "
+                                   f"or null")
+        if not 0 < exp.onset_f1 <= 1:
+            raise TrainConfigError(f"experiment.onset_f1={exp.onset_f1!r} must be in (0, 1]")
+        if exp.max_restarts < 1:
+            raise TrainConfigError(f"experiment.max_restarts={exp.max_restarts!r} must be >= 1 "
+                                   f"(experiment.restart_without_onset_frames=null restarts "
+                                   f"never)")
+        last_seed = self.seed + RESTART_SEED_STRIDE * exp.max_restarts
+        if last_seed >= TRAINING_SEED_LIMIT:
+            raise TrainConfigError(f"experiment.max_restarts={exp.max_restarts!r} with seed="
+                                   f"{self.seed}: attempt {exp.max_restarts} would train with "
+                                   f"seed {last_seed}, not below {TRAINING_SEED_LIMIT}")
+        if self.env.kind == "vmas":
+            raise TrainConfigError(f"experiment.restart_without_onset_frames={limit} watches the "
+                                   f"flocking task's F1; env.kind=vmas has none")
 
     def _validate_env_kind(self) -> None:
         from flock_torchrl.envs.factory import KINDS

@@ -16,7 +16,7 @@ from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDic
 from tqdm import tqdm
 
 from flock_torchrl.algorithms.common import TrainingHyperparameters
-from flock_torchrl.config import TrainConfig, TrainConfigError
+from flock_torchrl.config import RESTART_SEED_STRIDE, TrainConfig, TrainConfigError
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.factory import env_info_for, make_training_env
 from flock_torchrl.metrics import evaluate_metrics
@@ -42,11 +42,29 @@ class Experiment:
         self.task = cfg.env.training_task()
         exp = cfg.experiment
         self.flocking = cfg.env.kind == "flocking"  # FlockingEnv itself, not a foreign env
-        self.env = make_training_env(cfg.env, self.task, cfg.seed, self.device)
+        self.workers = exp.collector_workers
+        # exact resume needs the env's episodes in this process
+        self.exact_resume = self.flocking and self.workers == 1
+        self._build_learner(cfg.seed, exp.total_frames)
+        self.eval_task = self.task.replace(crash_on_collision=True)
+        self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
+                                       self.device)
+        self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,
+                         "last_eval_frames": 0, "last_checkpoint_frames": 0, "train_arrivals": 0,
+                         "restarts": 0, "attempt_start_frames": 0, "attempt_onset": False}
+        self.logger = RunLogger(self.run_dir / "logs", cfg.logger,
+                                None if cfg.resume else cfg.to_dict())
+        self._stop_signal: str | None = None
+
+    def _build_learner(self, seed: int, total_frames: int) -> None:
+        """The env, algorithm, collector and replay buffer of one attempt, as a new run with
+        `seed` and `total_frames` builds them (torch's global RNG seeded with `seed` before)."""
+        cfg, exp = self.cfg, self.cfg.experiment
+        self.env = make_training_env(cfg.env, self.task, seed, self.device)
         env_info = env_info_for(cfg, self.env)
         hparams = TrainingHyperparameters(gamma=exp.gamma, actor_lr=exp.actor_lr,
                                           critic_lr=exp.critic_lr, tau=exp.tau,
-                                          total_frames=exp.total_frames,
+                                          total_frames=total_frames,
                                           max_grad_norm=exp.max_grad_norm)
         self.algorithm = cfg.algorithm_class()(cfg.algorithm_config(), env_info, hparams,
                                                self.device)
@@ -56,9 +74,6 @@ class Experiment:
             except NotImplementedError as error:
                 raise TrainConfigError(f"experiment.lr_end_fraction={exp.lr_end_fraction}: "
                                        f"{error}") from error
-        self.workers = exp.collector_workers
-        # exact resume needs the env's episodes in this process
-        self.exact_resume = self.flocking and self.workers == 1
         if self.workers == 1:
             self.collector = Collector(self.env, self.algorithm.exploration_policy,
                                        frames_per_batch=exp.frames_per_batch, total_frames=-1,
@@ -66,26 +81,38 @@ class Experiment:
                                        # the neighbour window is the env's (CatFrames); no primer
                                        auto_register_policy_transforms=False)
         else:
-            make_env = functools.partial(make_training_env, cfg.env, self.task, cfg.seed,
+            make_env = functools.partial(make_training_env, cfg.env, self.task, seed,
                                          cfg.device)
             self.collector = MultiSyncCollector(
                 [make_env] * self.workers, self.algorithm.exploration_policy,
                 frames_per_batch=exp.frames_per_batch, total_frames=-1, device=self.device,
                 cat_results=0)  # batch [workers x num_envs, T]
-            self.collector.set_seed(cfg.seed)
+            self.collector.set_seed(seed)
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(exp.buffer_size, device=self.device),
             sampler=SamplerWithoutReplacement() if self.algorithm.on_policy else None,
             batch_size=exp.batch_size)
-        self.eval_task = self.task.replace(crash_on_collision=True)
-        self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
-                                       self.device)
-        self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,
-                         "last_eval_frames": 0, "last_checkpoint_frames": 0, "train_arrivals": 0}
-        self.logger = RunLogger(self.run_dir / "logs", cfg.logger,
-                                None if cfg.resume else cfg.to_dict())
         self.running_return = torch.zeros(self.workers * cfg.env.num_envs, device=self.device)
-        self._stop_signal: str | None = None
+
+    def attempt_seed(self, restarts: int) -> int:
+        """The seed of the run's attempt after `restarts` restarts."""
+        return self.cfg.seed + RESTART_SEED_STRIDE * restarts
+
+    def start_attempt(self, restarts: int, start_frames: int) -> None:
+        """Replace the learner by a new one, as `flock-train seed=attempt_seed(restarts)
+        experiment.total_frames=<total - start_frames>` would start it: new networks,
+        optimizers, noise, buffer and env episodes; the run's frame count, logs, best policy
+        and wall budget go on."""
+        self.collector.shutdown()
+        torch.manual_seed(self.attempt_seed(restarts))
+        self._build_learner(self.attempt_seed(restarts),
+                            self.cfg.experiment.total_frames - start_frames)
+        self.counters.update(restarts=restarts, attempt_start_frames=start_frames,
+                             attempt_onset=False, train_arrivals=0)
+
+    def attempt_frames(self) -> int:
+        """Frames of the current attempt (all of the run's when it never restarted)."""
+        return self.counters["frames"] - self.counters["attempt_start_frames"]
 
     # ------------------------------------------------------------------ loop
     def train(self, stop_after_frames: int | None = None) -> dict:
@@ -112,6 +139,9 @@ class Experiment:
                 self._check_arrivals()
                 if counters["frames"] - counters["last_eval_frames"] >= exp.eval_every_frames:
                     stats.update(self.evaluate_now())
+                if self._restart_without_onset():
+                    batches = iter(self.collector)
+                    stats["restarts"] = counters["restarts"]
                 counters["train_seconds"] += time.perf_counter() - start
                 stats["train_seconds"] = counters["train_seconds"]
                 self.logger.log(stats, counters["frames"])
@@ -129,12 +159,29 @@ class Experiment:
         self.collector.shutdown()
         return {**last, **counters, "stopped_by": self._stop_signal}
 
+    def _restart_without_onset(self) -> bool:
+        """Start a new attempt when no periodic evaluation of this attempt reached F1 >=
+        `experiment.onset_f1` by `experiment.restart_without_onset_frames` of its frames (a late
+        start, which ends worse: docs/training.md), at most `experiment.max_restarts` times."""
+        exp, counters = self.cfg.experiment, self.counters
+        limit = exp.restart_without_onset_frames
+        if limit is None or counters["attempt_onset"] or self.attempt_frames() < limit \
+                or counters["restarts"] >= exp.max_restarts:
+            return False
+        restarts = counters["restarts"] + 1
+        tqdm.write(f"flock-train: no evaluation reached F1 >= {exp.onset_f1} in "
+                   f"{self.attempt_frames()} frames of attempt {restarts - 1} (experiment."
+                   f"restart_without_onset_frames={limit}); attempt {restarts} starts at frame "
+                   f"{counters['frames']} with seed {self.attempt_seed(restarts)}")
+        self.start_attempt(restarts, counters["frames"])
+        return True
+
     def _check_arrivals(self) -> None:
         """Stop like a signal (checkpoint, no final evaluation, a sweep goes on to its next
         job) when no training episode has ended with an arrival by
         `experiment.stop_without_arrival_frames`: the hovering failure."""
         limit, counters = self.cfg.experiment.stop_without_arrival_frames, self.counters
-        if limit is None or not self.flocking or counters["frames"] < limit \
+        if limit is None or not self.flocking or self.attempt_frames() < limit \
                 or counters["train_arrivals"] > 0:
             return
         self._stop_signal = "no_arrival"
@@ -148,7 +195,7 @@ class Experiment:
         resumed run switches at the same frame)."""
         after = self.cfg.env.crash_on_after_frames
         env = self.env.base_env
-        if self.flocking and after is not None and self.counters["frames"] >= after \
+        if self.flocking and after is not None and self.attempt_frames() >= after \
                 and not env.task.crash_on_collision:
             env.task = env.task.replace(crash_on_collision=True)
 
@@ -165,7 +212,7 @@ class Experiment:
         if exp.lr_end_fraction != 1.0:
             stats["lr_scale"] = self._lr_scale()
             self.algorithm.set_learning_rate_scale(stats["lr_scale"])
-        if counters["frames"] < exp.warmup_frames:
+        if self.attempt_frames() < exp.warmup_frames:
             return stats
         update_start = time.perf_counter()
         totals: dict[str, float] = {}
@@ -192,7 +239,8 @@ class Experiment:
         `experiment.lr_end_fraction` at total_frames (a function of the counter, so a resumed
         run continues the same schedule)."""
         exp = self.cfg.experiment
-        progress = min(1.0, self.counters["frames"] / exp.total_frames)
+        attempt_total = exp.total_frames - self.counters["attempt_start_frames"]
+        progress = min(1.0, self.attempt_frames() / attempt_total)
         return 1.0 - (1.0 - exp.lr_end_fraction) * progress
 
     def _batch_stats(self, batch: TensorDictBase) -> dict:
@@ -239,7 +287,11 @@ class Experiment:
         scalars = _means(metrics, "eval")
         if self.cfg.env.kind != "vmas":
             for label, policy in self.algorithm.extra_eval_policies().items():
-                scalars.update(_means(self._flocking_metrics(policy), f"eval_{label}"))
+                extra = self._flocking_metrics(policy)
+                scalars.update(_means(extra, f"eval_{label}"))
+                score = max(score, extra["F1_arrival_rate"]["mean"])
+            if score >= self.cfg.experiment.onset_f1:
+                self.counters["attempt_onset"] = True
         return scalars
 
     def _flocking_metrics(self, policy) -> dict:

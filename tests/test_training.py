@@ -113,6 +113,15 @@ def test_paper_preset_uses_table_one():
     ("experiment.stop_without_arrival_frames=0", "stop_without_arrival_frames=0"),
     ("env=vmas_navigation algo.actor=mlp experiment.stop_without_arrival_frames=10",
      "counts the arrivals of env.kind=flocking only, not 'vmas'"),
+    ("experiment.restart_without_onset_frames=0", "restart_without_onset_frames=0 must be"),
+    ("experiment.restart_without_onset_frames=1024",
+     "restart_without_onset_frames=1024 must be >= 1 and below experiment.total_frames=1024"),
+    ("experiment.restart_without_onset_frames=512 experiment.onset_f1=0", "onset_f1=0.0"),
+    ("experiment.restart_without_onset_frames=512 experiment.max_restarts=0", "max_restarts=0"),
+    ("seed=950000 experiment.restart_without_onset_frames=512",
+     "attempt 1 would train with seed 1050000, not below 1000000"),
+    ("env=vmas_navigation algo.actor=mlp experiment.restart_without_onset_frames=512",
+     "watches the flocking task's F1; env.kind=vmas has none"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
     ("algo.action_penalty_slow_free=-1", "action_penalty_slow_free=-1 must be >= 0 or null"),
@@ -311,6 +320,60 @@ def test_a_run_without_a_training_arrival_stops_with_a_checkpoint(tmp_path, caps
     assert find_checkpoint(tmp_path).parent.parent == tmp_path
     resumed = run(train_config(f"resume={tmp_path}"), tmp_path)
     assert resumed["stopped_by"] is None and resumed["frames"] == 1024
+
+
+# onset_f1=1: no evaluation of an untrained actor (4 episodes) reaches it, so the run restarts
+RESTART = ["experiment.restart_without_onset_frames=512", "experiment.onset_f1=1.0"]
+
+
+@pytest.mark.parametrize("algo", ["bcddpg", "ddpg"])
+def test_a_restart_without_onset_trains_as_a_new_run_of_its_seed(algo, tmp_path, capsys):
+    """The attempt after a restart at frame 512 of 1024 is `seed=100000
+    experiment.total_frames=512` trained from scratch: the same parameters (noise annealing and
+    the falling learning rate over the attempt's own frames); the run's frames go on."""
+    options = [f"algo={algo}", "experiment.lr_end_fraction=0.1"]
+    restarted = Experiment(train_config(*options, *RESTART), tmp_path / "restarted")
+    stats = restarted.train()
+    assert stats["restarts"] == 1 and stats["attempt_start_frames"] == 512
+    assert stats["frames"] == 1024
+    captured = capsys.readouterr()
+    assert "attempt 1 starts at frame 512 with seed 100000" in captured.out + captured.err
+    fresh = Experiment(train_config(*options, "seed=100000", "experiment.total_frames=512"),
+                       tmp_path / "fresh")
+    fresh.train()
+    expected, got = parameters(fresh), parameters(restarted)
+    assert expected.keys() == got.keys()
+    for name in expected:
+        assert torch.equal(expected[name], got[name]), name
+    logged = (tmp_path / "restarted" / "logs" / "train" / "scalars" / "restarts.csv").read_text()
+    assert float(logged.split()[0].split(",")[1]) == 1
+
+
+def test_resume_after_a_restart_is_exact(tmp_path):
+    straight = Experiment(train_config(*RESTART), tmp_path / "straight")
+    straight.train()
+    first = Experiment(train_config(*RESTART), tmp_path / "split")
+    first.train(stop_after_frames=768)
+    assert first.counters["restarts"] == 1
+    second = Experiment(train_config(*RESTART), tmp_path / "split")
+    restore(second, tmp_path / "split")
+    assert second.counters["restarts"] == 1 and second.counters["frames"] == 768
+    second.train()
+    expected, got = parameters(straight), parameters(second)
+    for name in expected:
+        assert torch.equal(expected[name], got[name]), name
+
+
+def test_restarts_stop_at_max_restarts(tmp_path):
+    """Attempt 1 reaches no onset either by its own 256th frame; max_restarts=1 keeps it."""
+    cfg = train_config("experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
+                       "experiment.eval_every_frames=128")
+    stats = Experiment(cfg, tmp_path).train()
+    assert stats["restarts"] == 1 and stats["attempt_start_frames"] == 256
+    cfg = train_config("experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
+                       "experiment.eval_every_frames=128", "experiment.max_restarts=3")
+    stats = Experiment(cfg, tmp_path / "three").train()
+    assert stats["restarts"] == 3 and stats["attempt_start_frames"] == 768
 
 
 def test_sigkill_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path):

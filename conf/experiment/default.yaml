@@ -3,6 +3,9 @@ total_frames: 2000000  # env frames (one frame: one step of one episode of N UAV
 max_wall_minutes: 40  # training stops here at the latest (periodic evaluations included)
 stop_after_frames: null  # end this invocation earlier; resume continues the same run
 stop_without_arrival_frames: null  # stop the run (checkpointed, no final eval) if no training episode arrived by here (a run that learned had its first at 0.71M)
+restart_without_onset_frames: null  # a new attempt (new networks, buffer, noise, env seed; the same run, logs and frame budget) if no periodic evaluation of this attempt reached onset_f1 by this many of its frames: late starts end worse (docs/training.md)
+onset_f1: 0.1  # F1 of a periodic evaluation (the deployed or the online actor) that counts as the onset of learning
+max_restarts: 1  # attempts after the first, at most; attempt k trains with seed + 100000 k
 frames_per_batch: 1024  # frames per collection (num_envs x steps)
 updates_per_batch: 8  # optimizer updates after each collection
 warmup_frames: 4096  # frames collected before the first update
