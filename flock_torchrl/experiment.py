@@ -101,14 +101,17 @@ class Experiment:
     def start_attempt(self, restarts: int, start_frames: int) -> None:
         """Replace the learner by a new one, as `flock-train seed=attempt_seed(restarts)
         experiment.total_frames=<total - start_frames>` would start it: new networks,
-        optimizers, noise, buffer and env episodes; the run's frame count, logs, best policy
-        and wall budget go on."""
+        optimizers, noise, buffer, env episodes, evaluation cadence and best policy; the run's
+        frame count, logs and wall budget go on."""
         self.collector.shutdown()
         torch.manual_seed(self.attempt_seed(restarts))
         self._build_learner(self.attempt_seed(restarts),
                             self.cfg.experiment.total_frames - start_frames)
         self.counters.update(restarts=restarts, attempt_start_frames=start_frames,
-                             attempt_onset=False, train_arrivals=0)
+                             attempt_onset=False, train_arrivals=0,
+                             last_eval_frames=start_frames)  # evaluations at its own cadence
+        for key in ("best_eval_score", "best_eval_frames"):  # the best policy is the attempt's
+            self.counters.pop(key, None)
 
     def attempt_frames(self) -> int:
         """Frames of the current attempt (all of the run's when it never restarted)."""

@@ -345,6 +345,12 @@ def test_a_restart_without_onset_trains_as_a_new_run_of_its_seed(algo, tmp_path,
     assert expected.keys() == got.keys()
     for name in expected:
         assert torch.equal(expected[name], got[name]), name
+    best = [torch.load(tmp_path / run / "policy_best.pt", weights_only=False)
+            for run in ("restarted", "fresh")]
+    assert restarted.counters["best_eval_frames"] == 1024
+    assert fresh.counters["best_eval_frames"] == 512
+    for name, value in best[1]["actor"].items():
+        assert torch.equal(value, best[0]["actor"][name]), name
     logged = (tmp_path / "restarted" / "logs" / "train" / "scalars" / "restarts.csv").read_text()
     assert float(logged.split()[0].split(",")[1]) == 1
 
