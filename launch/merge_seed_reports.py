@@ -1,7 +1,7 @@
 """Mean and 95 % interval over seeds of the policies of several flock-eval metrics.json files.
 
     python launch/merge_seed_reports.py OUT.json METRICS.json [...] [--compare A B]
-        [--against A POLICY] [--drop LABEL]
+        [--against A POLICY] [--drop LABEL] [--substitute LABEL=REPLACEMENT]
 
 METRICS.json: a flock-eval metrics.json, or an OUT.json of this script.
 
@@ -12,7 +12,10 @@ same metrics in both (a baseline such as apf_tight evaluated again checks that t
 the same); otherwise it is refused. `--compare A B` (repeatable) adds, per M and metric, Welch's
 t-test of seed group A against seed group B, each seed's mean one sample; `--against A POLICY`
 (repeatable) the one-sample t-test of seed group A's means against the mean of a fixed policy
-such as apf_tight; `--drop LABEL` (repeatable) leaves a policy out.
+such as apf_tight; `--drop LABEL` (repeatable) leaves a policy out; `--substitute
+LABEL=REPLACEMENT` (repeatable) puts REPLACEMENT's metrics in LABEL's place, in LABEL's seed
+group, and leaves REPLACEMENT out (a rule applied afterwards, such as a restarted run standing in
+for the run it restarted; recorded under "substituted").
 """
 
 from __future__ import annotations
@@ -26,9 +29,10 @@ from flock_torchrl.report import (compare_seed_groups, eval_protocol, over_seeds
                                   seed_group_above_policy)
 
 
-def merge(paths: list[Path], drop: tuple[str, ...] = ()) -> dict:
+def merge(paths: list[Path], drop: tuple[str, ...] = (),
+          substitute: dict[str, str] | None = None) -> dict:
     """The protocol, every policy's per-M metrics and the over-seeds summary of `paths`, without
-    the labels in `drop`."""
+    the labels in `drop`, and with `substitute`'s replacements' metrics under its labels."""
     payloads = [json.loads(path.read_text()) for path in paths]
     protocol = eval_protocol(payloads[0])
     results: dict = {}
@@ -45,7 +49,24 @@ def merge(paths: list[Path], drop: tuple[str, ...] = ()) -> dict:
     if missing:
         raise SystemExit(f"--drop {missing}: no such policy label; labels: {sorted(results)}")
     results = {label: per_m for label, per_m in results.items() if label not in drop}
-    return {"protocol": protocol, "metrics": results, "over_seeds": over_seeds(results)}
+    substitute = substitute or {}
+    unknown = [name for pair in substitute.items() for name in pair if name not in results]
+    if unknown:
+        raise SystemExit(f"--substitute {unknown}: no such policy label; labels: "
+                         f"{sorted(results)}")
+    for label, replacement in substitute.items():
+        results[label] = results.pop(replacement)
+    merged = {"protocol": protocol, "metrics": results, "over_seeds": over_seeds(results)}
+    if substitute:
+        merged["substituted"] = dict(substitute)
+    return merged
+
+
+def _substitution(text: str) -> tuple[str, str]:
+    label, sep, replacement = text.partition("=")
+    if not sep or not label or not replacement or label == replacement:
+        raise argparse.ArgumentTypeError(f"{text!r} is not LABEL=REPLACEMENT with two labels")
+    return label, replacement
 
 
 def main() -> None:
@@ -59,11 +80,17 @@ def main() -> None:
                         help="one-sample t-test of seed group A against the fixed policy POLICY")
     parser.add_argument("--drop", action="append", default=[], metavar="LABEL",
                         help="leave this policy label out (e.g. a failed seed reported apart)")
+    parser.add_argument("--substitute", type=_substitution, action="append", default=[],
+                        metavar="LABEL=REPLACEMENT",
+                        help="REPLACEMENT's metrics stand in for LABEL's (REPLACEMENT left out)")
     args = parser.parse_args()
     for path in args.metrics:
         if not path.is_file():
             parser.error(f"{path} is not a file")
-    merged = merge(args.metrics, tuple(args.drop))
+    labels = [label for pair in args.substitute for label in pair]
+    if len(set(labels)) != len(labels):
+        parser.error(f"--substitute uses a label twice: {args.substitute}")
+    merged = merge(args.metrics, tuple(args.drop), dict(args.substitute))
     try:
         merged["comparisons"] = {f"{a} vs {b}": compare_seed_groups(merged["metrics"], a, b)
                                  for a, b in args.compare}
@@ -76,7 +103,8 @@ def main() -> None:
                          + " ".join(str(p) for p in [args.out, *args.metrics])
                          + "".join(f" --compare {a} {b}" for a, b in args.compare)
                          + "".join(f" --against {a} {p}" for a, p in args.against)
-                         + "".join(f" --drop {label}" for label in args.drop))
+                         + "".join(f" --drop {label}" for label in args.drop)
+                         + "".join(f" --substitute {a}={b}" for a, b in args.substitute))
     write_json_atomic(args.out, merged)
     for name, per_m in merged["over_seeds"].items():
         print(name, " ".join(f"M={m}: {v['F1_arrival_rate']['mean']:.3f} ± "

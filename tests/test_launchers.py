@@ -175,6 +175,24 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
                               "--drop", "ctl_seed9"], capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0 and "--drop ['ctl_seed9']: no such policy label" in refused.stderr
+    # --substitute: base_seed1's metrics stand in for ctl_seed2's, in ctl's group
+    substituted = tmp_path / "substituted.json"
+    result = subprocess.run([sys.executable, str(script), str(substituted), str(out), str(base),
+                             "--substitute", "ctl_seed2=base_seed1"], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    payload = json.loads(substituted.read_text())
+    assert "base_seed1" not in payload["metrics"]
+    assert payload["substituted"] == {"ctl_seed2": "base_seed1"}
+    assert "--substitute ctl_seed2=base_seed1" in payload["command"]
+    summary = payload["over_seeds"]["ctl (3 seeds)"]["6"]["F1_arrival_rate"]
+    assert abs(summary["mean"] - (f1[0] + f1[1] + base_f1[1]) / 3) < 1e-12
+    for bad, named in [("ctl_seed2=base_seed7", "--substitute ['base_seed7']: no such policy"),
+                       ("ctl_seed2", "'ctl_seed2' is not LABEL=REPLACEMENT")]:
+        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
+                                  str(out), str(base), "--substitute", bad],
+                                 capture_output=True, text=True, timeout=120)
+        assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
 
     other = run("other", ["ctl_seed3=apf_tight"], episodes=10)
     refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(first),
