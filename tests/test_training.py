@@ -370,6 +370,16 @@ def test_resume_after_a_restart_is_exact(tmp_path):
         assert torch.equal(expected[name], got[name]), name
 
 
+def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):
+    cfg = train_config(*EASY, "algo=ddpg", "experiment.eval_every_frames=4096",
+                       "experiment.restart_without_onset_frames=12288", "experiment.onset_f1=0.5")
+    stats = Experiment(cfg, tmp_path).train()
+    assert stats["restarts"] == 0 and stats["attempt_onset"]
+    evaluated = (tmp_path / "logs/train/scalars/eval/F1_arrival_rate.csv").read_text().split()
+    assert any(int(step) <= 12288 and float(f1) >= 0.5
+               for step, f1 in (row.split(",") for row in evaluated))
+
+
 def test_restarts_stop_at_max_restarts(tmp_path):
     """Attempt 1 reaches no onset either by its own 256th frame; max_restarts=1 keeps it."""
     cfg = train_config("experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
