@@ -524,3 +524,40 @@ def test_late_vs_final_splits_the_evaluated_runs_by_their_onset(tmp_path):
     assert malformed.returncode != 0 and "'bcddpg_margin25'" in malformed.stderr
     no_m = run("--pair", "ddpg_margin25=ddpg_margin25", "--obstacles", "11")
     assert no_m.returncode != 0 and "no M = 11" in no_m.stderr
+
+
+def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
+    """launch/paired_sign_test.py: BCDDPG against DDPG of the same seed, seeds 12-14 of the
+    screen; the p is the binomial tail at one half, and bad pairs are refused by name."""
+    import json
+    import math
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "paired_sign_test.py"
+    files = [root / f"results/recipes/eval_screen_margin25_seed{s}/metrics.json"
+             for s in (12, 13, 14)]
+    pairs = [f"bcddpg_c256pp_margin25_seed{s}=ddpg_margin25_seed{s}" for s in (12, 13, 14)]
+    out = tmp_path / "sign.json"
+    result = subprocess.run([sys.executable, str(script), str(out), *map(str, files),
+                             *[arg for p in pairs for arg in ("--pair", p)]],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    per_m = json.loads(out.read_text())["per_m"]
+    assert sorted(per_m) == ["10", "5", "6", "7", "8", "9"]
+    for m, row in per_m.items():
+        values = [(json.loads(f.read_text())["metrics"][p.split("=")[0]][m]["F1_arrival_rate"]
+                   ["mean"], json.loads(f.read_text())["metrics"][p.split("=")[1]][m]
+                   ["F1_arrival_rate"]["mean"]) for f, p in zip(files, pairs)]
+        wins = sum(a > b for a, b in values)
+        assert row["wins"] == wins and row["n"] == 3
+        assert row["p_greater"] == pytest.approx(sum(math.comb(3, k) for k in range(wins, 4)) / 8)
+        assert row["mean_difference"] == pytest.approx(sum(a - b for a, b in values) / 3)
+    assert f"M=6: {per_m['6']['wins']} of 3 pairs" in result.stdout
+    for bad, named in [("ddpg_margin25_seed12=ddpg_margin25_seed99", "['ddpg_margin25_seed99']"),
+                       ("ddpg_margin25_seed12", "is not A=B")]:
+        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
+                                  str(files[0]), "--pair", bad], capture_output=True, text=True,
+                                 timeout=120)
+        assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
+    assert not (tmp_path / "no.json").exists()
