@@ -561,3 +561,34 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
                                  timeout=120)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
     assert not (tmp_path / "no.json").exists()
+
+
+def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
+    """launch/restart_rule_census.py on the ten DDPG runs at M = 6: the rule at 0.61M frames
+    restarts the three that had no onset by then (seeds 1 and 9 started at 0.80M and 0.75M,
+    seed 5 never); a bad --at or run folder is refused."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "restart_rule_census.py"
+    runs = [f"ddpg_seed{s}={root}/results/recipes/runs/ddpg_avg_m6_seed{s}" for s in range(10)]
+    out = tmp_path / "census.json"
+    result = subprocess.run([sys.executable, str(script), str(out), *runs, "--at", "610304"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    census = json.loads(out.read_text())
+    restarted = census["groups"]["ddpg"]["restarted"]
+    assert sorted(restarted) == ["ddpg_seed1", "ddpg_seed5", "ddpg_seed9"]
+    assert restarted["ddpg_seed5"] == 0.0 and restarted["ddpg_seed9"] > 0.9
+    assert census["restarted"] == 3 and census["of"] == 10
+    assert census["attempt_frames"] == 2_000_000 - 610304
+    assert all(row["best_f1_by_at"] >= 0.1 for label, row in census["runs"].items()
+               if label not in restarted)
+    for bad, named in [([runs[0], "--at", "3000000"],
+                        "--at 3000000 must be in (0, --total 2000000)"),
+                       ([runs[0], "ddpg_seed0=/no/such/run", "--at", "610304"],
+                        "existing folder")]:
+        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), *bad],
+                                 capture_output=True, text=True, timeout=120)
+        assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
