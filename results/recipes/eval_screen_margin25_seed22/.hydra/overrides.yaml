@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_seed22=outputs/train/screen/bcddpg_margin25_seed22/policy_best.pt','ddpg_margin25_seed22=outputs/train/screen/ddpg_margin25_seed22/policy_best.pt']
+- save_trajectories=false
