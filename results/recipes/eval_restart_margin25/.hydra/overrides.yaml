@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_restart_seed17=results/recipes/bcddpg_c256pp_margin25_restart_seed17_best.pt','bcddpg_c256pp_margin25_restart_seed23=results/recipes/bcddpg_c256pp_margin25_restart_seed23_best.pt','ddpg_margin25_restart_seed13=results/recipes/ddpg_margin25_restart_seed13_best.pt','ddpg_margin25_restart_seed17=results/recipes/ddpg_margin25_restart_seed17_best.pt','ddpg_margin25_restart_seed18=results/recipes/ddpg_margin25_restart_seed18_best.pt']
+- save_trajectories=false
