@@ -21,6 +21,7 @@ for the run it restarted; recorded under "substituted").
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -62,17 +63,32 @@ def merge(paths: list[Path], drop: tuple[str, ...] = (),
     return merged
 
 
-def _substitution(text: str) -> tuple[str, str]:
-    label, sep, replacement = text.partition("=")
-    if not sep or not label or not replacement or label == replacement:
-        raise argparse.ArgumentTypeError(f"{text!r} is not LABEL=REPLACEMENT with two labels")
-    return label, replacement
+def label_pair(text: str, form: str = "A=B") -> tuple[str, str]:
+    """`A=B` as two different policy labels (an argparse type)."""
+    a, sep, b = text.partition("=")
+    if not sep or not a or not b or a == b:
+        raise argparse.ArgumentTypeError(f"{text!r} is not {form} with two labels")
+    return a, b
+
+
+def metrics_parser(doc: str) -> argparse.ArgumentParser:
+    """A parser of `OUT.json METRICS.json [...]` described by `doc`'s first line."""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0])
+    parser.add_argument("out", type=Path)
+    parser.add_argument("metrics", type=Path, nargs="+")
+    return parser
+
+
+def parse_metrics_args(parser: argparse.ArgumentParser) -> argparse.Namespace:
+    args = parser.parse_args()
+    for path in args.metrics:
+        if not path.is_file():
+            parser.error(f"{path} is not a file")
+    return args
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("out", type=Path)
-    parser.add_argument("metrics", type=Path, nargs="+")
+    parser = metrics_parser(__doc__)
     parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"),
                         help="Welch's t-test of seed group A against B (names without _seed<k>)")
     parser.add_argument("--against", nargs=2, action="append", default=[],
@@ -80,13 +96,12 @@ def main() -> None:
                         help="one-sample t-test of seed group A against the fixed policy POLICY")
     parser.add_argument("--drop", action="append", default=[], metavar="LABEL",
                         help="leave this policy label out (e.g. a failed seed reported apart)")
-    parser.add_argument("--substitute", type=_substitution, action="append", default=[],
+    parser.add_argument("--substitute", type=functools.partial(label_pair,
+                                                             form="LABEL=REPLACEMENT"),
+                        action="append", default=[],
                         metavar="LABEL=REPLACEMENT",
                         help="REPLACEMENT's metrics stand in for LABEL's (REPLACEMENT left out)")
-    args = parser.parse_args()
-    for path in args.metrics:
-        if not path.is_file():
-            parser.error(f"{path} is not a file")
+    args = parse_metrics_args(parser)
     labels = [label for pair in args.substitute for label in pair]
     if len(set(labels)) != len(labels):
         parser.error(f"--substitute uses a label twice: {args.substitute}")

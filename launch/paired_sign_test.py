@@ -14,10 +14,7 @@ probability of at least that many wins out of the pairs at one half
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
-from merge_seed_reports import merge
+from merge_seed_reports import label_pair, merge, metrics_parser, parse_metrics_args
 from scipy.stats import binomtest
 
 from flock_torchrl.evaluate import write_json_atomic
@@ -41,23 +38,11 @@ def sign_test(metrics: dict, pairs: list[tuple[str, str]], metric: str) -> dict:
     return per_m
 
 
-def _pair(text: str) -> tuple[str, str]:
-    a, sep, b = text.partition("=")
-    if not sep or not a or not b or a == b:
-        raise argparse.ArgumentTypeError(f"{text!r} is not A=B with two policy labels")
-    return a, b
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("out", type=Path)
-    parser.add_argument("metrics", type=Path, nargs="+")
-    parser.add_argument("--pair", type=_pair, action="append", required=True, metavar="A=B")
+    parser = metrics_parser(__doc__)
+    parser.add_argument("--pair", type=label_pair, action="append", required=True, metavar="A=B")
     parser.add_argument("--metric", default="F1_arrival_rate")
-    args = parser.parse_args()
-    for path in args.metrics:
-        if not path.is_file():
-            parser.error(f"{path} is not a file")
+    args = parse_metrics_args(parser)
     merged = merge(args.metrics)
     metrics = merged["metrics"]
     first = next(iter(metrics.values()))
