@@ -74,7 +74,7 @@ class ExperimentConfig:
     max_wall_minutes: float | None = None  # stop earlier once this much training time passed
     stop_after_frames: int | None = None  # end this invocation here; the run stays resumable
     stop_without_arrival_frames: int | None = None  # stop a run no training arrival reached by here
-    restart_without_onset_frames: int | None = None  # new attempt if no evaluation reached onset_f1 by here
+    restart_without_onset_frames: int | None = None  # new attempt if no onset_f1 by here
     onset_f1: float = 0.1  # the F1 of a periodic evaluation that counts as the onset of learning
     max_restarts: int = 1  # attempts after the first, at most
     frames_per_batch: int = 1024  # frames per collection, a multiple of env.num_envs

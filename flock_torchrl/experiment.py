@@ -238,9 +238,9 @@ class Experiment:
         return stats
 
     def _lr_scale(self) -> float:
-        """Learning-rate factor at the current frame count: 1 at the start, falling linearly to
-        `experiment.lr_end_fraction` at total_frames (a function of the counter, so a resumed
-        run continues the same schedule)."""
+        """Learning-rate factor at the current frame count: 1 at the start of the attempt,
+        falling linearly to `experiment.lr_end_fraction` at total_frames (a function of the
+        counters, so a resumed run continues the same schedule)."""
         exp = self.cfg.experiment
         attempt_total = exp.total_frames - self.counters["attempt_start_frames"]
         progress = min(1.0, self.attempt_frames() / attempt_total)

@@ -612,6 +612,15 @@ def test_training_with_two_collector_processes_runs_and_resumes(tmp_path):
     assert load_trained_policy(tmp_path).frames == 1024
 
 
+def test_a_restart_with_two_collector_processes_replaces_them(tmp_path):
+    cfg = train_config("experiment.collector_workers=2", "experiment.frames_per_batch=256",
+                       *RESTART)
+    experiment = Experiment(cfg, tmp_path)
+    stats = experiment.train()
+    assert stats["restarts"] == 1 and stats["frames"] == 1024 and stats["updates"] > 0
+    assert load_trained_policy(tmp_path).frames == 1024
+
+
 @pytest.mark.parametrize("folder, policy, label, m", [
     ("train_r200/eval", "train_r200/bcddpg_seed0_best.pt", "bcddpg_seed0", 6),
     ("recipes/eval_free2_m8", "recipes/free2_m8_seed1_best.pt", "bcddpg_seed1", 10),
