@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_rule_seed24=results/recipes/bcddpg_c256pp_margin25_rule_seed24_best.pt','ddpg_margin25_rule_seed24=results/recipes/ddpg_margin25_rule_seed24_best.pt',apf_tight]
+- save_trajectories=false
