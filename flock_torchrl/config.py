@@ -20,6 +20,11 @@ TRAINING_SEED_LIMIT = 1_000_000  # evaluation layouts use seeds from here up
 RESTART_SEED_STRIDE = 100_000  # attempt k of a run with seed S trains with seed S + k * stride
 
 
+def attempt_seed(seed: int, restarts: int) -> int:
+    """The training seed of a run with `seed` after `restarts` restarts."""
+    return seed + RESTART_SEED_STRIDE * restarts
+
+
 class TrainConfigError(ValueError):
     """A training setting has a value the run cannot start with."""
 
@@ -250,7 +255,7 @@ class TrainConfig:
             raise TrainConfigError(f"experiment.max_restarts={exp.max_restarts!r} must be >= 1 "
                                    f"(experiment.restart_without_onset_frames=null restarts "
                                    f"never)")
-        last_seed = self.seed + RESTART_SEED_STRIDE * exp.max_restarts
+        last_seed = attempt_seed(self.seed, exp.max_restarts)
         if last_seed >= TRAINING_SEED_LIMIT:
             raise TrainConfigError(f"experiment.max_restarts={exp.max_restarts!r} with seed="
                                    f"{self.seed}: attempt {exp.max_restarts} would train with "

@@ -16,7 +16,7 @@ from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDic
 from tqdm import tqdm
 
 from flock_torchrl.algorithms.common import TrainingHyperparameters
-from flock_torchrl.config import RESTART_SEED_STRIDE, TrainConfig, TrainConfigError
+from flock_torchrl.config import TrainConfig, TrainConfigError, attempt_seed
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.factory import env_info_for, make_training_env
 from flock_torchrl.metrics import evaluate_metrics
@@ -94,19 +94,15 @@ class Experiment:
             batch_size=exp.batch_size)
         self.running_return = torch.zeros(self.workers * cfg.env.num_envs, device=self.device)
 
-    def attempt_seed(self, restarts: int) -> int:
-        """The seed of the run's attempt after `restarts` restarts."""
-        return self.cfg.seed + RESTART_SEED_STRIDE * restarts
-
     def start_attempt(self, restarts: int, start_frames: int) -> None:
-        """Replace the learner by a new one, as `flock-train seed=attempt_seed(restarts)
+        """Replace the learner by a new one, as `flock-train seed=<attempt_seed(seed, restarts)>
         experiment.total_frames=<total - start_frames>` would start it: new networks,
         optimizers, noise, buffer, env episodes, evaluation cadence and best policy; the run's
         frame count, logs and wall budget go on."""
         self.collector.shutdown()
-        torch.manual_seed(self.attempt_seed(restarts))
-        self._build_learner(self.attempt_seed(restarts),
-                            self.cfg.experiment.total_frames - start_frames)
+        seed = attempt_seed(self.cfg.seed, restarts)
+        torch.manual_seed(seed)
+        self._build_learner(seed, self.cfg.experiment.total_frames - start_frames)
         self.counters.update(restarts=restarts, attempt_start_frames=start_frames,
                              attempt_onset=False, train_arrivals=0,
                              last_eval_frames=start_frames)  # evaluations at its own cadence
@@ -175,7 +171,7 @@ class Experiment:
         tqdm.write(f"flock-train: no evaluation reached F1 >= {exp.onset_f1} in "
                    f"{self.attempt_frames()} frames of attempt {restarts - 1} (experiment."
                    f"restart_without_onset_frames={limit}); attempt {restarts} starts at frame "
-                   f"{counters['frames']} with seed {self.attempt_seed(restarts)}")
+                   f"{counters['frames']} with seed {attempt_seed(self.cfg.seed, restarts)}")
         self.start_attempt(restarts, counters["frames"])
         return True
 

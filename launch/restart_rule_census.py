@@ -59,8 +59,8 @@ def main() -> None:
             parser.error(f"{item!r} is not LABEL=RUN_DIR with an existing folder")
         runs[label] = census(Path(folder), args.at, args.threshold, args.total - args.at)
     groups: dict[str, dict] = {}
-    for label, row in runs.items():
-        groups.setdefault(group_name(label), {}).setdefault("runs", []).append(label)
+    for label in runs:
+        groups.setdefault(group_name(label), {"runs": []})["runs"].append(label)
     for name, group in groups.items():
         rows = [runs[label] for label in group["runs"]]
         group["restarted"] = {label: runs[label]["best_f1"] for label in group["runs"]
