@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_rule_seed26=results/recipes/bcddpg_c256pp_margin25_rule_seed26_best.pt','ddpg_margin25_rule_seed26=results/recipes/ddpg_margin25_rule_seed26_best.pt']
+- save_trajectories=false
