@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+import sys
 from pathlib import Path
 
 import hydra
@@ -35,7 +37,7 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
         from flock_torchrl.evaluate import evaluate_trained
 
         evaluate_trained(cfg, run_dir)
-    return stats
+    return {**stats, "run_dir": run_dir}
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
@@ -43,7 +45,19 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     train_cfg = train_config_from_hydra(cfg)
-    run(train_cfg, Path(HydraConfig.get().runtime.output_dir))
+    stats = run(train_cfg, Path(HydraConfig.get().runtime.output_dir))
+    exit_if_signalled(stats)
+
+
+def exit_if_signalled(stats: dict) -> None:
+    """After SIGINT or SIGTERM (checkpoint written) exit with 128 + the signal's number, as a
+    killed process would: a scheduler sees the run unfinished, and a sweep stops there."""
+    name = stats["stopped_by"]
+    if name not in ("SIGINT", "SIGTERM"):
+        return
+    print(f"flock-train: stopped by {name} at {stats['frames']} frames; checkpoint written, "
+          f"continue with: flock-train resume={stats['run_dir']}", file=sys.stderr)
+    raise SystemExit(128 + signal.Signals[name].value)
 
 
 if __name__ == "__main__":

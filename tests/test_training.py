@@ -529,11 +529,32 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr[-2000:]
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]  # unfinished, as a kill
     latest = find_checkpoint(run_dir)
     frames = int(latest.name.split("-")[1])
     assert 0 < frames < 10_000_000
+    assert f"stopped by SIGTERM at {frames} frames" in stderr
+    assert f"flock-train resume={run_dir}" in stderr
     assert not (run_dir / "eval").exists()  # an interrupted run is not evaluated
+
+
+def test_sigint_stops_a_sweep_instead_of_going_on_to_its_next_job(tmp_path):
+    sweep = tmp_path / "sweep"
+    overrides = [o for o in TINY if "total_frames" not in o and "checkpoint_every" not in o]
+    proc = subprocess.Popen([sys.executable, "-m", "flock_torchrl.train", "-m", "seed=0,1",
+                             *overrides, "experiment.total_frames=10000000",
+                             "experiment.checkpoint_every_frames=10000000",
+                             f"hydra.sweep.dir={sweep}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    scalars = sweep / "0_bcddpg_n6_seed0" / "logs" / "train" / "scalars" / "loss_value.csv"
+    while time.time() < deadline and not scalars.exists() and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGINT, stderr[-2000:]
+    assert find_checkpoint(sweep / "0_bcddpg_n6_seed0").exists()
+    assert not (sweep / "1_bcddpg_n6_seed1").exists()
 
 
 def test_periodic_evaluation_keeps_the_best_policy(tmp_path):
