@@ -1,0 +1,2 @@
+- policies=['bcddpg_c256pp_margin25_rule_seed35=results/recipes/bcddpg_c256pp_margin25_rule_seed35_best.pt','ddpg_margin25_rule_seed35=results/recipes/ddpg_margin25_rule_seed35_best.pt']
+- save_trajectories=false
