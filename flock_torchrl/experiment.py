@@ -25,6 +25,7 @@ from flock_torchrl.run_logger import RunLogger
 
 
 BEST_POLICY = "policy_best.pt"  # the actor of the periodic evaluation with the highest F1
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # checkpoint and stop the run
 
 
 class TrainingDivergedError(RuntimeError):
@@ -127,7 +128,7 @@ class Experiment:
         batches = iter(self.collector)
         progress = tqdm(total=exp.total_frames, initial=counters["frames"], unit="frame",
                         desc=f"flock-train {self.cfg.algo_name}", dynamic_ncols=True)
-        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
         try:
             while (counters["frames"] < stop_at and counters["train_seconds"] < budget_s
                    and self._stop_signal is None):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import sys
 from pathlib import Path
 
@@ -12,7 +11,7 @@ from omegaconf import DictConfig
 from flock_torchrl import CONF_DIR
 from flock_torchrl.checkpoint import find_checkpoint, init_networks, read_saved_config, restore
 from flock_torchrl.config import TrainConfig, resumed_config, train_config_from_hydra
-from flock_torchrl.experiment import Experiment
+from flock_torchrl.experiment import STOP_SIGNALS, Experiment
 
 
 def run(cfg: TrainConfig, run_dir: Path) -> dict:
@@ -50,14 +49,14 @@ def main(cfg: DictConfig) -> None:
 
 
 def exit_if_signalled(stats: dict) -> None:
-    """After SIGINT or SIGTERM (checkpoint written) exit with 128 + the signal's number, as a
+    """After a stop signal (checkpoint written) exit with 128 + the signal's number, as a
     killed process would: a scheduler sees the run unfinished, and a sweep stops there."""
-    name = stats["stopped_by"]
-    if name not in ("SIGINT", "SIGTERM"):
+    stopped_by = next((s for s in STOP_SIGNALS if s.name == stats["stopped_by"]), None)
+    if stopped_by is None:
         return
-    print(f"flock-train: stopped by {name} at {stats['frames']} frames; checkpoint written, "
-          f"continue with: flock-train resume={stats['run_dir']}", file=sys.stderr)
-    raise SystemExit(128 + signal.Signals[name].value)
+    print(f"flock-train: stopped by {stopped_by.name} at {stats['frames']} frames; checkpoint "
+          f"written, continue with: flock-train resume={stats['run_dir']}", file=sys.stderr)
+    raise SystemExit(128 + stopped_by)
 
 
 if __name__ == "__main__":

@@ -515,21 +515,27 @@ def test_resume_from_the_command_line_continues_the_run(tmp_path):
     assert "resume: None" in texts[0].read_text()
 
 
-def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
-    run_dir = tmp_path / "run"
+def signal_long_training(args, run_dir, sig):
+    """Start `flock-train` with `args` on a budget it will not finish, send `sig` once `run_dir`
+    logged a loss, and return (exit code, stderr)."""
     overrides = [o for o in TINY if "total_frames" not in o and "checkpoint_every" not in o]
-    proc = subprocess.Popen([sys.executable, "-m", "flock_torchrl.train", *overrides,
+    proc = subprocess.Popen([sys.executable, "-m", "flock_torchrl.train", *args, *overrides,
                              "experiment.total_frames=10000000",
-                             "experiment.checkpoint_every_frames=10000000",
-                             f"hydra.run.dir={run_dir}"],
+                             "experiment.checkpoint_every_frames=10000000"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     scalars = run_dir / "logs" / "train" / "scalars" / "loss_value.csv"
     while time.time() < deadline and not scalars.exists() and proc.poll() is None:
         time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]  # unfinished, as a kill
+    return proc.returncode, stderr
+
+
+def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    code, stderr = signal_long_training([f"hydra.run.dir={run_dir}"], run_dir, signal.SIGTERM)
+    assert code == 128 + signal.SIGTERM, stderr[-2000:]  # unfinished, as a kill
     latest = find_checkpoint(run_dir)
     frames = int(latest.name.split("-")[1])
     assert 0 < frames < 10_000_000
@@ -540,19 +546,9 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
 
 def test_sigint_stops_a_sweep_instead_of_going_on_to_its_next_job(tmp_path):
     sweep = tmp_path / "sweep"
-    overrides = [o for o in TINY if "total_frames" not in o and "checkpoint_every" not in o]
-    proc = subprocess.Popen([sys.executable, "-m", "flock_torchrl.train", "-m", "seed=0,1",
-                             *overrides, "experiment.total_frames=10000000",
-                             "experiment.checkpoint_every_frames=10000000",
-                             f"hydra.sweep.dir={sweep}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    scalars = sweep / "0_bcddpg_n6_seed0" / "logs" / "train" / "scalars" / "loss_value.csv"
-    while time.time() < deadline and not scalars.exists() and proc.poll() is None:
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGINT, stderr[-2000:]
+    code, stderr = signal_long_training(["-m", "seed=0,1", f"hydra.sweep.dir={sweep}"],
+                                        sweep / "0_bcddpg_n6_seed0", signal.SIGINT)
+    assert code == 128 + signal.SIGINT, stderr[-2000:]
     assert find_checkpoint(sweep / "0_bcddpg_n6_seed0").exists()
     assert not (sweep / "1_bcddpg_n6_seed1").exists()
 
