@@ -2,7 +2,7 @@
 defaults:
   - env: flocking  # the training task
   - algo: bcddpg  # bcddpg | ddpg | a user's algorithm (its _target_ class)
-  - experiment: default  # default | quick | paper | ppo | m8_averaged | m6_penalty
+  - experiment: default  # default | quick | paper | ppo | m8_averaged | m6_penalty | m6_margin | m6_margin_rule | m6_averaged_margin_rule
   - logger: csv  # csv | tensorboard | wandb
   - _self_
 

@@ -88,6 +88,23 @@ def test_m6_margin_preset_is_m6_penalty_with_the_margin_the_study_trained_with()
     assert preset.algo == study.algo and preset.experiment == study.experiment
 
 
+@pytest.mark.parametrize("preset, spelled_out", [
+    ("m6_margin_rule", ["experiment=m6_margin", "experiment.restart_without_onset_frames=610000"]),
+    ("m6_averaged_margin_rule", ["algo=ddpg", "experiment=m8_averaged", "env.n_obstacles=6",
+                                 "env.collision_margin=0.005",
+                                 "experiment.restart_without_onset_frames=610000"]),
+])
+def test_rule_presets_equal_the_fresh_seed_test_s_commands(preset, spelled_out):
+    algo = [o for o in spelled_out if o.startswith("algo=")]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        from_preset = train_config_from_hydra(compose("config",
+                                                      overrides=[f"experiment={preset}", *algo]))
+        from_command = train_config_from_hydra(compose("config", overrides=spelled_out))
+    assert from_preset == from_command
+    assert from_preset.experiment.restart_without_onset_frames == 610000
+    assert from_preset.env.collision_margin == 0.005 and from_preset.env.n_obstacles == 6
+
+
 def test_paper_preset_uses_table_one():
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = train_config_from_hydra(compose("config", overrides=["experiment=paper"]))
