@@ -1,0 +1,22 @@
+policies:
+- bcddpg_margin25_r3w3_seed36=results/recipes/bcddpg_margin25_r3w3_seed36_best.pt
+- bcddpg_margin25_r3w3_seed37=results/recipes/bcddpg_margin25_r3w3_seed37_best.pt
+- ddpg_margin25_r3w3_seed36=results/recipes/ddpg_margin25_r3w3_seed36_best.pt
+- ddpg_margin25_r3w3_seed37=results/recipes/ddpg_margin25_r3w3_seed37_best.pt
+n_obstacles:
+- 5
+- 6
+- 7
+- 8
+- 9
+- 10
+episodes: 500
+n_agents: 6
+seed: 1000000
+batch_size: 500
+device: cpu
+threads: 1
+task: {}
+scene_obstacles: 8
+scene_seed: 7
+save_trajectories: false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_margin25_r3w3_seed36=results/recipes/bcddpg_margin25_r3w3_seed36_best.pt','bcddpg_margin25_r3w3_seed37=results/recipes/bcddpg_margin25_r3w3_seed37_best.pt','ddpg_margin25_r3w3_seed36=results/recipes/ddpg_margin25_r3w3_seed36_best.pt','ddpg_margin25_r3w3_seed37=results/recipes/ddpg_margin25_r3w3_seed37_best.pt']
+- save_trajectories=false
