@@ -101,6 +101,9 @@ class ExperimentConfig:
     keep_checkpoints: int = 3  # the newest k are kept
     final_eval: bool = True  # run flock-eval on the trained policy at the end
     select_best: bool = True  # evaluate the periodic evaluation's best actor, not the last
+    # the best actor: the best F1 among periodic evaluations with F7 <= this, when any has
+    # (else the best of all); null: of all
+    select_best_max_f7: float | None = None
     final_eval_episodes: int = 500
     final_eval_obstacles: list[int] = field(default_factory=lambda: [5, 6, 7, 8, 9, 10])
     final_eval_compare: list[str] = field(default_factory=lambda: ["apf_tight", "apf_spread"])
@@ -221,6 +224,13 @@ class TrainConfig:
                                    f"{exp.stop_without_arrival_frames!r} must be >= 1 or null")
         if exp.restart_without_onset_frames is not None:
             self._validate_restarts()
+        max_f7 = exp.select_best_max_f7
+        if max_f7 is not None and not 0 < max_f7 < math.inf:
+            raise TrainConfigError(f"experiment.select_best_max_f7={max_f7!r} must be a finite "
+                                   f"distance > 0 or null")
+        if max_f7 is not None and env.kind == "vmas":
+            raise TrainConfigError(f"experiment.select_best_max_f7={max_f7!r} reads the flocking "
+                                   f"task's F7; env.kind=vmas has none")
         if exp.max_wall_minutes is not None and exp.max_wall_minutes <= 0:
             raise TrainConfigError(f"experiment.max_wall_minutes={exp.max_wall_minutes!r} "
                                    f"must be > 0 or null")

@@ -107,7 +107,7 @@ class Experiment:
         self.counters.update(restarts=restarts, attempt_start_frames=start_frames,
                              attempt_onset=False, train_arrivals=0,
                              last_eval_frames=start_frames)  # evaluations at its own cadence
-        for key in ("best_eval_score", "best_eval_frames"):  # the best policy is the attempt's
+        for key in ("best_eval_score", "best_eval_tight", "best_eval_frames"):  # the attempt's
             self.counters.pop(key, None)
 
     def attempt_frames(self) -> int:
@@ -278,10 +278,15 @@ class Experiment:
             metrics = self._flocking_metrics(self.algorithm.policy)
             score = metrics["F1_arrival_rate"]["mean"]
         # the score: F1 on the flocking task, the mean episode return on another
-        if score > self.counters.get("best_eval_score", -math.inf):
+        tight = self._tight_enough(metrics)
+        best = (False, -math.inf)
+        if "best_eval_score" in self.counters:  # runs from before the F7 limit had all tight
+            best = (self.counters.get("best_eval_tight", True), self.counters["best_eval_score"])
+        if (tight, score) > best:
             from flock_torchrl.checkpoint import save_policy
 
             self.counters["best_eval_score"] = score
+            self.counters["best_eval_tight"] = tight
             self.counters["best_eval_frames"] = self.counters["frames"]
             save_policy(self, self.run_dir / BEST_POLICY)
         scalars = _means(metrics, "eval")
@@ -293,6 +298,12 @@ class Experiment:
             if score >= self.cfg.experiment.onset_f1:
                 self.counters["attempt_onset"] = True
         return scalars
+
+    def _tight_enough(self, metrics: dict) -> bool:
+        """Whether the evaluation's F7 is within `experiment.select_best_max_f7` (always, when
+        that is null): the best policy is the best F1 of those that are, if any is."""
+        limit = self.cfg.experiment.select_best_max_f7
+        return limit is None or metrics["F7_neighbour_distance"]["mean"] <= limit
 
     def _flocking_metrics(self, policy) -> dict:
         env = with_neighbour_history(

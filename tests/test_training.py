@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import signal
 import subprocess
@@ -44,7 +45,8 @@ def parameters(experiment):
 # ---------------------------------------------------------------- configs
 @pytest.mark.parametrize("group, options", [
     ("env", ["flocking"]), ("algo", ["bcddpg", "ddpg"]),
-    ("experiment", ["default", "quick", "paper", "m8_averaged", "m6_penalty", "m6_margin"]),
+    ("experiment", ["default", "quick", "paper", "m8_averaged", "m6_penalty", "m6_margin",
+                    "m6_margin_rule", "m6_averaged_margin_rule"]),
     ("logger", ["csv", "tensorboard", "wandb"]),
 ])
 def test_every_config_group_composes(group, options):
@@ -139,6 +141,9 @@ def test_paper_preset_uses_table_one():
      "attempt 1 would train with seed 1050000, not below 1000000"),
     ("env=vmas_navigation algo.actor=mlp experiment.restart_without_onset_frames=512",
      "watches the flocking task's F1; env.kind=vmas has none"),
+    ("experiment.select_best_max_f7=0", "select_best_max_f7=0.0 must be a finite distance"),
+    ("env=vmas_navigation algo.actor=mlp experiment.select_best_max_f7=0.05",
+     "select_best_max_f7=0.05 reads the flocking task's F7; env.kind=vmas has none"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
     ("algo.action_penalty_slow_free=-1", "action_penalty_slow_free=-1 must be >= 0 or null"),
@@ -385,6 +390,40 @@ def test_resume_after_a_restart_is_exact(tmp_path):
     expected, got = parameters(straight), parameters(second)
     for name in expected:
         assert torch.equal(expected[name], got[name]), name
+
+
+def logged_evaluations(run_dir) -> list[tuple[int, float, float]]:
+    """(frame, F1, F7) of each periodic evaluation, as logged."""
+    scalars = Path(run_dir) / "logs/train/scalars/eval"
+    columns = [dict(row.split(",") for row in (scalars / name).read_text().split())
+               for name in ("F1_arrival_rate.csv", "F7_neighbour_distance.csv")]
+    return [(int(frame), float(columns[0][frame]), float(columns[1][frame]))
+            for frame in columns[0]]
+
+
+def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path):
+    """The F7 limit changes which actor is kept, not the training: with no evaluation within it
+    the best of all is kept; with the tightest evaluation's F7 as the limit, that one is."""
+    every_128 = "experiment.eval_every_frames=128"
+    loose = Experiment(train_config(every_128, "experiment.select_best_max_f7=1e-9"),
+                       tmp_path / "none_tight")
+    loose.train()
+    evaluations = logged_evaluations(tmp_path / "none_tight")
+    assert len(evaluations) == 8
+    best_of_all = max(evaluations, key=lambda e: e[1])  # the first of equal F1s
+    assert loose.counters["best_eval_frames"] == best_of_all[0]
+    assert loose.counters["best_eval_tight"] is False
+    measured = [e for e in evaluations if not math.isnan(e[2])]
+    tightest = min(measured, key=lambda e: e[2])
+    assert tightest[0] != best_of_all[0]  # so the limit has a choice to change
+    limit = f"experiment.select_best_max_f7={tightest[2]!r}"
+    tight = Experiment(train_config(every_128, limit), tmp_path / "tightest")
+    tight.train()
+    assert logged_evaluations(tmp_path / "tightest") == evaluations
+    within = [e for e in measured if e[2] <= tightest[2]]
+    assert tight.counters["best_eval_frames"] == max(within, key=lambda e: e[1])[0]
+    assert tight.counters["best_eval_tight"] is True
+    assert tight.counters["best_eval_score"] == max(e[1] for e in within)
 
 
 def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):
