@@ -25,6 +25,7 @@ from flock_torchrl.run_logger import RunLogger
 
 
 BEST_POLICY = "policy_best.pt"  # the actor of the periodic evaluation with the highest F1
+BEST_F1_POLICY = "policy_best_f1.pt"  # with experiment.select_best_max_f7: the highest F1 of all
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # checkpoint and stop the run
 
 
@@ -107,7 +108,8 @@ class Experiment:
         self.counters.update(restarts=restarts, attempt_start_frames=start_frames,
                              attempt_onset=False, train_arrivals=0,
                              last_eval_frames=start_frames)  # evaluations at its own cadence
-        for key in ("best_eval_score", "best_eval_tight", "best_eval_frames"):  # the attempt's
+        for key in ("best_eval_score", "best_eval_tight", "best_eval_frames", "best_f1_score",
+                    "best_f1_frames"):  # the best policies are the attempt's
             self.counters.pop(key, None)
 
     def attempt_frames(self) -> int:
@@ -282,13 +284,18 @@ class Experiment:
         best = (False, -math.inf)
         if "best_eval_score" in self.counters:  # runs from before the F7 limit had all tight
             best = (self.counters.get("best_eval_tight", True), self.counters["best_eval_score"])
-        if (tight, score) > best:
-            from flock_torchrl.checkpoint import save_policy
+        from flock_torchrl.checkpoint import save_policy
 
+        if (tight, score) > best:
             self.counters["best_eval_score"] = score
             self.counters["best_eval_tight"] = tight
             self.counters["best_eval_frames"] = self.counters["frames"]
             save_policy(self, self.run_dir / BEST_POLICY)
+        if self.cfg.experiment.select_best_max_f7 is not None \
+                and score > self.counters.get("best_f1_score", -math.inf):
+            self.counters["best_f1_score"] = score
+            self.counters["best_f1_frames"] = self.counters["frames"]
+            save_policy(self, self.run_dir / BEST_F1_POLICY)
         scalars = _means(metrics, "eval")
         if self.cfg.env.kind != "vmas":
             for label, policy in self.algorithm.extra_eval_policies().items():

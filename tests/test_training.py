@@ -413,6 +413,7 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
     best_of_all = max(evaluations, key=lambda e: e[1])  # the first of equal F1s
     assert loose.counters["best_eval_frames"] == best_of_all[0]
     assert loose.counters["best_eval_tight"] is False
+    assert loose.counters["best_f1_frames"] == best_of_all[0]
     measured = [e for e in evaluations if not math.isnan(e[2])]
     tightest = min(measured, key=lambda e: e[2])
     assert tightest[0] != best_of_all[0]  # so the limit has a choice to change
@@ -424,6 +425,11 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
     assert tight.counters["best_eval_frames"] == max(within, key=lambda e: e[1])[0]
     assert tight.counters["best_eval_tight"] is True
     assert tight.counters["best_eval_score"] == max(e[1] for e in within)
+    assert tight.counters["best_f1_frames"] == best_of_all[0]  # policy_best_f1.pt, beside it
+    kept = [torch.load(tmp_path / run / name, weights_only=False)["actor"]
+            for run, name in (("none_tight", "policy_best.pt"), ("tightest", "policy_best_f1.pt"))]
+    for name, value in kept[0].items():
+        assert torch.equal(value, kept[1][name]), name
 
 
 def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):
