@@ -24,7 +24,7 @@ from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.run_logger import RunLogger
 
 
-BEST_POLICY = "policy_best.pt"  # the actor of the periodic evaluation with the highest F1
+BEST_POLICY = "policy_best.pt"  # the periodic evaluation's highest F1 (within select_best_max_f7)
 BEST_F1_POLICY = "policy_best_f1.pt"  # with experiment.select_best_max_f7: the highest F1 of all
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # checkpoint and stop the run
 
@@ -279,13 +279,13 @@ class Experiment:
         else:
             metrics = self._flocking_metrics(self.algorithm.policy)
             score = metrics["F1_arrival_rate"]["mean"]
+        from flock_torchrl.checkpoint import save_policy
+
         # the score: F1 on the flocking task, the mean episode return on another
         tight = self._tight_enough(metrics)
         best = (False, -math.inf)
         if "best_eval_score" in self.counters:  # runs from before the F7 limit had all tight
             best = (self.counters.get("best_eval_tight", True), self.counters["best_eval_score"])
-        from flock_torchrl.checkpoint import save_policy
-
         if (tight, score) > best:
             self.counters["best_eval_score"] = score
             self.counters["best_eval_tight"] = tight
