@@ -110,19 +110,39 @@ def seed_group_above_policy(results: dict[str, dict[str, dict]], name: str, poli
     """Per M and metric, the one-sample t-test of the per-seed means of policy `name` (labels
     `<name>_seed<k>`) against the mean of the fixed policy `policy` (a controller evaluated once,
     such as apf_tight), with that mean as `reference`."""
-    labels = seed_groups(results).get(name, [])
-    if len(labels) < 2:
-        raise ValueError(f"seed_group_above_policy: {name!r} needs at least two seeds, has "
-                         f"{labels}; seed groups: {sorted(seed_groups(results))}")
     if policy not in results:
         raise ValueError(f"seed_group_above_policy: no policy {policy!r}; labels: "
                          f"{sorted(results)}")
+    return _one_sample_tests(results, name, metrics, lambda m, metric: _mean_or_nan(
+        results[policy].get(m, {}).get(metric)))
+
+
+def seed_group_against_value(results: dict[str, dict[str, dict]], name: str, metric: str,
+                             value: float) -> dict[str, dict[str, dict]]:
+    """Per M, the one-sample t-test of the per-seed means of `metric` of policy `name` against
+    the fixed `value` (a target such as F1 0.95), with `p_less` beside `p_greater`."""
+    if metric not in METRIC_NAMES:
+        raise ValueError(f"seed_group_against_value: no metric {metric!r}; metrics: "
+                         f"{list(METRIC_NAMES)}")
+    out = _one_sample_tests(results, name, (metric,), lambda m, metric: value)
+    for per_metric in out.values():
+        for test in per_metric.values():
+            test["p_less"] = 1.0 - test["p_greater"]
+    return out
+
+
+def _one_sample_tests(results: dict[str, dict[str, dict]], name: str, metrics: tuple[str, ...],
+                      reference_of) -> dict[str, dict[str, dict]]:
+    labels = seed_groups(results).get(name, [])
+    if len(labels) < 2:
+        raise ValueError(f"{name!r} needs at least two seeds, has {labels}; seed groups: "
+                         f"{sorted(seed_groups(results))}")
     out: dict[str, dict[str, dict]] = {}
     for m in results[labels[0]]:
         out[m] = {}
         for metric in metrics:
             values = [_mean_or_nan(results[label][m].get(metric)) for label in labels]
-            reference = _mean_or_nan(results[policy].get(m, {}).get(metric))
+            reference = reference_of(m, metric)
             if any(math.isnan(v) for v in [*values, reference]) or len(set(values)) == 1:
                 continue  # undefined, or the seeds constant: no test
             out[m][metric] = {**one_sample_t_test(values, reference), "reference": reference}

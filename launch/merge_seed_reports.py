@@ -1,7 +1,8 @@
 """Mean and 95 % interval over seeds of the policies of several flock-eval metrics.json files.
 
     python launch/merge_seed_reports.py OUT.json METRICS.json [...] [--compare A B]
-        [--against A POLICY] [--drop LABEL] [--substitute LABEL=REPLACEMENT]
+        [--against A POLICY] [--threshold A METRIC VALUE] [--drop LABEL]
+        [--substitute LABEL=REPLACEMENT]
 
 METRICS.json: a flock-eval metrics.json, or an OUT.json of this script.
 
@@ -12,7 +13,9 @@ same metrics in both (a baseline such as apf_tight evaluated again checks that t
 the same); otherwise it is refused. `--compare A B` (repeatable) adds, per M and metric, Welch's
 t-test of seed group A against seed group B, each seed's mean one sample; `--against A POLICY`
 (repeatable) the one-sample t-test of seed group A's means against the mean of a fixed policy
-such as apf_tight; `--drop LABEL` (repeatable) leaves a policy out; `--substitute
+such as apf_tight; `--threshold A METRIC VALUE` (repeatable) the one-sample t-test of seed
+group A's means of METRIC (e.g. F1_arrival_rate) against VALUE, with p of above and of below;
+`--drop LABEL` (repeatable) leaves a policy out; `--substitute
 LABEL=REPLACEMENT` (repeatable) puts REPLACEMENT's metrics in LABEL's place, in LABEL's seed
 group, and leaves REPLACEMENT out (a rule applied afterwards, such as a restarted run standing in
 for the run it restarted; recorded under "substituted").
@@ -23,11 +26,12 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 from pathlib import Path
 
 from flock_torchrl.evaluate import write_json_atomic
 from flock_torchrl.report import (compare_seed_groups, eval_protocol, over_seeds,
-                                  seed_group_above_policy)
+                                  seed_group_above_policy, seed_group_against_value)
 
 
 def merge(paths: list[Path], drop: tuple[str, ...] = (),
@@ -94,6 +98,9 @@ def main() -> None:
     parser.add_argument("--against", nargs=2, action="append", default=[],
                         metavar=("A", "POLICY"),
                         help="one-sample t-test of seed group A against the fixed policy POLICY")
+    parser.add_argument("--threshold", nargs=3, action="append", default=[],
+                        metavar=("A", "METRIC", "VALUE"),
+                        help="one-sample t-test of seed group A's METRIC against VALUE")
     parser.add_argument("--drop", action="append", default=[], metavar="LABEL",
                         help="leave this policy label out (e.g. a failed seed reported apart)")
     parser.add_argument("--substitute", type=functools.partial(label_pair,
@@ -102,6 +109,13 @@ def main() -> None:
                         metavar="LABEL=REPLACEMENT",
                         help="REPLACEMENT's metrics stand in for LABEL's (REPLACEMENT left out)")
     args = parse_metrics_args(parser)
+    try:
+        thresholds = [(a, metric, float(value)) for a, metric, value in args.threshold]
+    except ValueError as error:
+        parser.error(f"--threshold: {error}")
+    for a, metric, value in thresholds:
+        if not math.isfinite(value):
+            parser.error(f"--threshold {a} {metric} {value}: the value must be finite")
     labels = [label for pair in args.substitute for label in pair]
     if len(set(labels)) != len(labels):
         parser.error(f"--substitute uses a label twice: {args.substitute}")
@@ -112,19 +126,31 @@ def main() -> None:
         merged["comparisons"].update({
             f"{a} above {policy}": seed_group_above_policy(merged["metrics"], a, policy)
             for a, policy in args.against})
+        merged["comparisons"].update({
+            f"{a} {metric} against {value}": seed_group_against_value(merged["metrics"], a,
+                                                                      metric, value)
+            for a, metric, value in thresholds})
     except ValueError as error:
         parser.error(str(error))
     merged["command"] = ("python launch/merge_seed_reports.py "
                          + " ".join(str(p) for p in [args.out, *args.metrics])
                          + "".join(f" --compare {a} {b}" for a, b in args.compare)
                          + "".join(f" --against {a} {p}" for a, p in args.against)
+                         + "".join(f" --threshold {a} {m} {v}" for a, m, v in args.threshold)
                          + "".join(f" --drop {label}" for label in args.drop)
                          + "".join(f" --substitute {a}={b}" for a, b in args.substitute))
     write_json_atomic(args.out, merged)
     for name, per_m in merged["over_seeds"].items():
         print(name, " ".join(f"M={m}: {v['F1_arrival_rate']['mean']:.3f} ± "
                              f"{v['F1_arrival_rate']['ci95']:.3f}" for m, v in per_m.items()))
+    against_values = {f"{a} {metric} against {value}": metric for a, metric, value in thresholds}
     for name, per_m in merged["comparisons"].items():
+        if name in against_values:
+            metric = against_values[name]
+            print(f"{metric}, {name}:", " ".join(
+                f"M={m}: {v[metric]['difference']:+.4f} (p above {v[metric]['p_greater']:.4f}, "
+                f"below {v[metric]['p_less']:.4f})" for m, v in per_m.items() if metric in v))
+            continue
         print(f"F1, {name}:", " ".join(
             f"M={m}: {v['F1_arrival_rate']['difference']:+.3f} "
             f"(p of A > B {v['F1_arrival_rate']['p_greater']:.3f})"

@@ -144,7 +144,8 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     base = run("base", ["base_seed0=apf_spread", "base_seed1=olfati_saber", "apf_tight"])
     compared = tmp_path / "compared.json"
     result = subprocess.run([sys.executable, str(script), str(compared), str(out), str(base),
-                             "--compare", "ctl", "base", "--against", "ctl", "apf_tight"],
+                             "--compare", "ctl", "base", "--against", "ctl", "apf_tight",
+                             "--threshold", "ctl", "F1_arrival_rate", "0.5"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
     comparisons = json.loads(compared.read_text())["comparisons"]
@@ -152,6 +153,17 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     apf_f1 = per_seed[0]["apf_tight"]["6"]["F1_arrival_rate"]["mean"]
     assert comparisons["ctl above apf_tight"]["6"]["F1_arrival_rate"] == {
         **one_sample_t_test(f1, apf_f1), "reference": apf_f1}
+    against_half = one_sample_t_test(f1, 0.5)
+    assert comparisons["ctl F1_arrival_rate against 0.5"]["6"] == {"F1_arrival_rate": {
+        **against_half, "reference": 0.5, "p_less": 1.0 - against_half["p_greater"]}}
+    assert "F1_arrival_rate, ctl F1_arrival_rate against 0.5: M=6" in result.stdout
+    for threshold, named in ((["ctl", "F1", "0.5"], "no metric 'F1'"),
+                             (["ctl", "F1_arrival_rate", "half"], "--threshold: could not convert"),
+                             (["ctl", "F1_arrival_rate", "nan"], "the value must be finite")):
+        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
+                                  str(out), "--threshold", *threshold], capture_output=True,
+                                 text=True, timeout=120)
+        assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-500:]
     base_f1 = [json.loads((tmp_path / "base/metrics.json").read_text())["metrics"][label]["6"]
                ["F1_arrival_rate"]["mean"] for label in ("base_seed0", "base_seed1")]
     assert test["n_a"] == 3 and test["n_b"] == 2
