@@ -1,0 +1,2 @@
+- policies=['bcddpg_margin25_r3w3_seed38=results/recipes/bcddpg_margin25_r3w3_seed38_best.pt']
+- save_trajectories=false
