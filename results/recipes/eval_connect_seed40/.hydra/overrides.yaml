@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_seed40=results/recipes/bcddpg_connect_seed40_best.pt','ddpg_connect_seed40=results/recipes/ddpg_connect_seed40_best.pt',apf_tight]
+- save_trajectories=false
