@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_seed41=results/recipes/bcddpg_connect_seed41_best.pt','ddpg_connect_seed41=results/recipes/ddpg_connect_seed41_best.pt']
+- save_trajectories=false

@@ -1,0 +1,19 @@
+policies:
+- bcddpg_margin25_r3w3_seed38_at702k=results/recipes/bcddpg_margin25_r3w3_seed38_at702k.pt
+n_obstacles:
+- 5
+- 6
+- 7
+- 8
+- 9
+- 10
+episodes: 500
+n_agents: 6
+seed: 1000000
+batch_size: 500
+device: cpu
+threads: 1
+task: {}
+scene_obstacles: 8
+scene_seed: 7
+save_trajectories: false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_margin25_r3w3_seed38_at702k=results/recipes/bcddpg_margin25_r3w3_seed38_at702k.pt']
+- save_trajectories=false
