@@ -124,7 +124,7 @@ def seed_group_against_value(results: dict[str, dict[str, dict]], name: str, met
     if metric not in METRIC_NAMES:
         raise ValueError(f"seed_group_against_value: no metric {metric!r}; metrics: "
                          f"{list(METRIC_NAMES)}")
-    out = _one_sample_tests(results, name, (metric,), lambda m, metric: value)
+    out = _one_sample_tests(results, name, (metric,), lambda _m, _metric: value)
     for per_metric in out.values():
         for test in per_metric.values():
             test["p_less"] = 1.0 - test["p_greater"]

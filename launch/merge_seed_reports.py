@@ -120,6 +120,8 @@ def main() -> None:
     if len(set(labels)) != len(labels):
         parser.error(f"--substitute uses a label twice: {args.substitute}")
     merged = merge(args.metrics, tuple(args.drop), dict(args.substitute))
+    against_values = {f"{a} {metric} against {value}": (a, metric, value)
+                      for a, metric, value in thresholds}
     try:
         merged["comparisons"] = {f"{a} vs {b}": compare_seed_groups(merged["metrics"], a, b)
                                  for a, b in args.compare}
@@ -127,9 +129,8 @@ def main() -> None:
             f"{a} above {policy}": seed_group_above_policy(merged["metrics"], a, policy)
             for a, policy in args.against})
         merged["comparisons"].update({
-            f"{a} {metric} against {value}": seed_group_against_value(merged["metrics"], a,
-                                                                      metric, value)
-            for a, metric, value in thresholds})
+            name: seed_group_against_value(merged["metrics"], *test)
+            for name, test in against_values.items()})
     except ValueError as error:
         parser.error(str(error))
     merged["command"] = ("python launch/merge_seed_reports.py "
@@ -143,10 +144,9 @@ def main() -> None:
     for name, per_m in merged["over_seeds"].items():
         print(name, " ".join(f"M={m}: {v['F1_arrival_rate']['mean']:.3f} ± "
                              f"{v['F1_arrival_rate']['ci95']:.3f}" for m, v in per_m.items()))
-    against_values = {f"{a} {metric} against {value}": metric for a, metric, value in thresholds}
     for name, per_m in merged["comparisons"].items():
         if name in against_values:
-            metric = against_values[name]
+            metric = against_values[name][1]
             print(f"{metric}, {name}:", " ".join(
                 f"M={m}: {v[metric]['difference']:+.4f} (p above {v[metric]['p_greater']:.4f}, "
                 f"below {v[metric]['p_less']:.4f})" for m, v in per_m.items() if metric in v))
