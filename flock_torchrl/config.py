@@ -104,6 +104,8 @@ class ExperimentConfig:
     # the best actor: the best F1 among periodic evaluations with F7 <= this, when any has
     # (else the best of all); null: of all
     select_best_max_f7: float | None = None
+    # with it: an evaluation counts as within the F7 limit only with F1 >= this too; null: any F1
+    select_best_min_f1: float | None = None
     final_eval_episodes: int = 500
     final_eval_obstacles: list[int] = field(default_factory=lambda: [5, 6, 7, 8, 9, 10])
     final_eval_compare: list[str] = field(default_factory=lambda: ["apf_tight", "apf_spread"])
@@ -231,6 +233,13 @@ class TrainConfig:
         if max_f7 is not None and env.kind == "vmas":
             raise TrainConfigError(f"experiment.select_best_max_f7={max_f7!r} reads the flocking "
                                    f"task's F7; env.kind=vmas has none")
+        min_f1 = exp.select_best_min_f1
+        if min_f1 is not None and not 0 < min_f1 <= 1:
+            raise TrainConfigError(f"experiment.select_best_min_f1={min_f1!r} must be in (0, 1] "
+                                   f"or null")
+        if min_f1 is not None and max_f7 is None:
+            raise TrainConfigError(f"experiment.select_best_min_f1={min_f1!r} qualifies "
+                                   f"experiment.select_best_max_f7, which is null")
         if exp.max_wall_minutes is not None and exp.max_wall_minutes <= 0:
             raise TrainConfigError(f"experiment.max_wall_minutes={exp.max_wall_minutes!r} "
                                    f"must be > 0 or null")

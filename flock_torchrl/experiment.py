@@ -308,9 +308,14 @@ class Experiment:
 
     def _tight_enough(self, metrics: dict) -> bool:
         """Whether the evaluation's F7 is within `experiment.select_best_max_f7` (always, when
-        that is null): the best policy is the best F1 of those that are, if any is."""
-        limit = self.cfg.experiment.select_best_max_f7
-        return limit is None or metrics["F7_neighbour_distance"]["mean"] <= limit
+        that is null) and its F1 at least `experiment.select_best_min_f1` (when set): the best
+        policy is the best F1 of those that are, if any is."""
+        exp = self.cfg.experiment
+        if exp.select_best_max_f7 is None:
+            return True
+        learned = exp.select_best_min_f1 is None \
+            or metrics["F1_arrival_rate"]["mean"] >= exp.select_best_min_f1
+        return learned and metrics["F7_neighbour_distance"]["mean"] <= exp.select_best_max_f7
 
     def _flocking_metrics(self, policy) -> dict:
         env = with_neighbour_history(

@@ -144,6 +144,10 @@ def test_paper_preset_uses_table_one():
     ("experiment.select_best_max_f7=0", "select_best_max_f7=0.0 must be a finite distance"),
     ("env=vmas_navigation algo.actor=mlp experiment.select_best_max_f7=0.05",
      "select_best_max_f7=0.05 reads the flocking task's F7; env.kind=vmas has none"),
+    ("experiment.select_best_min_f1=0.1",
+     "select_best_min_f1=0.1 qualifies experiment.select_best_max_f7, which is null"),
+    ("experiment.select_best_max_f7=0.05 experiment.select_best_min_f1=1.5",
+     "select_best_min_f1=1.5 must be in .0, 1. or null"),
     ("algo.noise_sigma_end=0.9", "noise_sigma_end"),
     ("algo.action_penalty_free=-1", "action_penalty_free"),
     ("algo.action_penalty_slow_free=-1", "action_penalty_slow_free=-1 must be >= 0 or null"),
@@ -403,7 +407,8 @@ def logged_evaluations(run_dir) -> list[tuple[int, float, float]]:
 
 def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path):
     """The F7 limit changes which actor is kept, not the training: with no evaluation within it
-    the best of all is kept; with the tightest evaluation's F7 as the limit, that one is."""
+    the best of all is kept; with the tightest evaluation's F7 as the limit, that one is; with a
+    minimum F1 above that evaluation's, the best of all again."""
     every_128 = "experiment.eval_every_frames=128"
     loose = Experiment(train_config(every_128, "experiment.select_best_max_f7=1e-9"),
                        tmp_path / "none_tight")
@@ -430,6 +435,15 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
             for run, name in (("none_tight", "policy_best.pt"), ("tightest", "policy_best_f1.pt"))]
     for name, value in kept[0].items():
         assert torch.equal(value, kept[1][name]), name
+    above_within = max(e[1] for e in within) + 0.01
+    assert above_within <= 1  # so a minimum F1 can leave every tight evaluation out
+    learned = Experiment(train_config(every_128, limit,
+                                      f"experiment.select_best_min_f1={above_within!r}"),
+                         tmp_path / "tight_and_learned")
+    learned.train()
+    assert logged_evaluations(tmp_path / "tight_and_learned") == evaluations
+    assert learned.counters["best_eval_tight"] is False
+    assert learned.counters["best_eval_frames"] == best_of_all[0]
 
 
 def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):

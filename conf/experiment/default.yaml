@@ -26,6 +26,7 @@ keep_checkpoints: 3  # newest checkpoints kept
 final_eval: true  # evaluate the trained policy (flock-eval protocol) when training ends
 select_best: true  # that policy is the periodic evaluation's best (policy_best.pt), not the last
 select_best_max_f7: null  # the best: the best F1 among periodic evaluations with F7 <= this (a tight flock), when any has; null: of all
+select_best_min_f1: null  # with select_best_max_f7: an evaluation counts as within the F7 limit only if its F1 is at least this too (evaluations before learning fly near the start and are often tight); null: any F1
 final_eval_episodes: 500  # episodes per M (paper: 500)
 final_eval_obstacles: [5, 6, 7, 8, 9, 10]  # M of the final evaluation (paper: 5..10)
 final_eval_compare: [apf_tight, apf_spread]  # baselines flown on the same layouts
