@@ -1,5 +1,5 @@
 # @package _global_
-# The best recipe measured (docs/training.md, Results): the default budget, trained and
+# The best recipe measured at M = 8 (docs/training.md, Results): the default budget, trained and
 # validated at M = 8 obstacles, the action penalty sparing |pre-tanh action| <= 2, and the
 # deployed policy an exponential average of the actor's weights (rate 0.001 per update).
 # Works with algo=bcddpg and algo=ddpg. `flock-train` without it trains at M = 6 (the paper's).
