@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_seed46=results/recipes/bcddpg_connect_seed46_best.pt','ddpg_connect_seed46=results/recipes/ddpg_connect_seed46_best.pt']
+- save_trajectories=false
