@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_f1_seed48=results/recipes/bcddpg_connect_f1_seed48_best.pt','ddpg_connect_f1_seed48=results/recipes/ddpg_connect_f1_seed48_best.pt']
+- save_trajectories=false
