@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_seed49=results/recipes/bcddpg_connect_seed49_best.pt','ddpg_connect_seed49=results/recipes/ddpg_connect_seed49_best.pt']
+- save_trajectories=false
