@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_seed50=results/recipes/bcddpg_connect_seed50_best.pt','ddpg_connect_seed50=results/recipes/ddpg_connect_seed50_best.pt']
+- save_trajectories=false
