@@ -1,0 +1,2 @@
+- policies=['bcddpg_connect_seed51=results/recipes/bcddpg_connect_seed51_best.pt','ddpg_connect_seed51=results/recipes/ddpg_connect_seed51_best.pt']
+- save_trajectories=false
