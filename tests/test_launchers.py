@@ -1,8 +1,13 @@
 """Hydra launchers as config: a two-seed sweep through submitit (its local executor, as a Slurm
 sweep runs) and through joblib, each run in its own process."""
 
+import contextlib
+import io
+import runpy
 import subprocess
 import sys
+import traceback
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,6 +15,33 @@ from hydra import compose, initialize_config_dir
 
 from flock_torchrl import CONF_DIR
 from test_training import TINY
+
+
+def run_script(script, *args, in_process=True) -> subprocess.CompletedProcess:
+    """`python script args`: its exit status, stdout and stderr. In this process by default, as
+    the interpreter runs a script (its folder first on sys.path, `SystemExit` as the status), so
+    a call does not pay for importing torch again; `in_process=False` starts a real process."""
+    argv = [str(script), *map(str, args)]
+    if not in_process:
+        return subprocess.run([sys.executable, *argv], capture_output=True, text=True,
+                              timeout=600)
+    stdout, stderr, status = io.StringIO(), io.StringIO(), 0
+    saved_argv, saved_path = sys.argv, sys.path[:]
+    sys.argv, sys.path[:0] = argv, [str(Path(script).parent)]
+    try:
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            try:
+                runpy.run_path(str(script), run_name="__main__")
+            except SystemExit as stop:
+                if isinstance(stop.code, str):
+                    print(stop.code, file=sys.stderr)
+                status = stop.code if isinstance(stop.code, int) else int(stop.code is not None)
+            except Exception:  # reported as the interpreter reports an uncaught error
+                traceback.print_exc()
+                status = 1
+    finally:
+        sys.argv, sys.path[:] = saved_argv, saved_path
+    return subprocess.CompletedProcess(argv, status, stdout.getvalue(), stderr.getvalue())
 
 
 @pytest.mark.parametrize("launcher, marker", [("local", ".submitit"), ("parallel", None)])
@@ -42,7 +74,6 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
     evaluated at that N."""
     import json
     import os
-    from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "launch" / "sweep_agents.sh"
     env = {**os.environ, "SEEDS": "0", "ALGOS": "ddpg", "AGENTS": "3,4", "JOBS": "2",
@@ -64,13 +95,11 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
 def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
     """launch/collision_causes.py on apf_tight: each M's F3 is covered by its two causes."""
     import json
-    from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "launch" / "collision_causes.py"
     out = tmp_path / "causes.json"
-    result = subprocess.run([sys.executable, str(script), str(out), "apf_tight", "--episodes",
-                             "40", "--obstacles", "6", "10"],
-                            capture_output=True, text=True, timeout=300)
+    result = run_script(script, str(out), "apf_tight", "--episodes", "40", "--obstacles", "6",
+                        "10", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     rows = json.loads(out.read_text())["policies"]["apf_tight"]
     assert set(rows) == {"6", "10"}
@@ -84,15 +113,13 @@ def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_p
     """launch/proposal_saturation.py on a committed actor whose neighbour sub-actor sits on
     tanh's tail (results/recipes/m6_proposal_saturation.json); a DDPG actor is refused."""
     import json
-    from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "proposal_saturation.py"
     actor = root / "results/recipes/bcddpg_c256_m6_seed1_best.pt"
     out = tmp_path / "saturation.json"
-    result = subprocess.run([sys.executable, str(script), str(actor), "--episodes", "8",
-                             "--obstacles", "6", "--ablate", "--out", str(out)],
-                            capture_output=True, text=True, timeout=300)
+    result = run_script(script, str(actor), "--episodes", "8", "--obstacles", "6", "--ablate",
+                        "--out", str(out), in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     row = json.loads(out.read_text())["policies"][str(actor)]["6"]
     for component in ("speed", "steer"):
@@ -104,8 +131,7 @@ def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_p
     assert abs(row["a_neighbours"]["F1_held_at_mean"] - row["F1"]) <= 0.05
     assert row["a_obstacles"]["F1_held_at_mean"] < row["F1"] - 0.3
     ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
-    refused = subprocess.run([sys.executable, str(script), str(ddpg), "--episodes", "2"],
-                             capture_output=True, text=True, timeout=300)
+    refused = run_script(script, str(ddpg), "--episodes", "2")
     assert refused.returncode != 0 and "has no sub-actors" in refused.stderr
 
 
@@ -113,7 +139,6 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     """Two flock-eval runs of one protocol merge into one over-seeds summary; a baseline in both
     must agree, and a run of another protocol is refused."""
     import json
-    from pathlib import Path
 
     from flock_torchrl.evaluate import EvalConfig, evaluate
     from flock_torchrl.metrics import one_sample_t_test
@@ -128,8 +153,7 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     second = run("second", ["ctl_seed2=olfati_saber", "apf_tight"])
     script = Path(__file__).resolve().parents[1] / "launch" / "merge_seed_reports.py"
     out = tmp_path / "merged.json"
-    result = subprocess.run([sys.executable, str(script), str(out), str(first), str(second)],
-                            capture_output=True, text=True, timeout=120)
+    result = run_script(script, str(out), str(first), str(second), in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     merged = json.loads(out.read_text())
     per_seed = [json.loads(path.read_text())["metrics"] for path in (first, second)]
@@ -143,10 +167,9 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     # a merged file merges again, and --compare tests one seed group against another
     base = run("base", ["base_seed0=apf_spread", "base_seed1=olfati_saber", "apf_tight"])
     compared = tmp_path / "compared.json"
-    result = subprocess.run([sys.executable, str(script), str(compared), str(out), str(base),
-                             "--compare", "ctl", "base", "--against", "ctl", "apf_tight",
-                             "--threshold", "ctl", "F1_arrival_rate", "0.5"],
-                            capture_output=True, text=True, timeout=120)
+    result = run_script(script, str(compared), str(out), str(base), "--compare", "ctl", "base",
+                        "--against", "ctl", "apf_tight", "--threshold", "ctl", "F1_arrival_rate",
+                        "0.5")
     assert result.returncode == 0, result.stderr[-3000:]
     comparisons = json.loads(compared.read_text())["comparisons"]
     test = comparisons["ctl vs base"]["6"]["F1_arrival_rate"]
@@ -160,38 +183,31 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     for threshold, named in ((["ctl", "F1", "0.5"], "no metric 'F1'"),
                              (["ctl", "F1_arrival_rate", "half"], "--threshold: could not convert"),
                              (["ctl", "F1_arrival_rate", "nan"], "the value must be finite")):
-        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
-                                  str(out), "--threshold", *threshold], capture_output=True,
-                                 text=True, timeout=120)
+        refused = run_script(script, str(tmp_path / "no.json"), str(out), "--threshold", *threshold)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-500:]
     base_f1 = [json.loads((tmp_path / "base/metrics.json").read_text())["metrics"][label]["6"]
                ["F1_arrival_rate"]["mean"] for label in ("base_seed0", "base_seed1")]
     assert test["n_a"] == 3 and test["n_b"] == 2
     assert abs(test["difference"] - (sum(f1) / 3 - sum(base_f1) / 2)) < 1e-12
     assert "F1, ctl vs base" in result.stdout
-    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
-                              "--compare", "ctl", "apf_tight"], capture_output=True, text=True,
-                             timeout=120)
+    refused = run_script(script, str(tmp_path / "no.json"), str(out), "--compare", "ctl",
+                         "apf_tight")
     assert refused.returncode != 0 and "'apf_tight' needs at least two seeds" in refused.stderr
-    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
-                              "--against", "ctl", "apf_loose"], capture_output=True, text=True,
-                             timeout=120)
+    refused = run_script(script, str(tmp_path / "no.json"), str(out), "--against", "ctl",
+                         "apf_loose")
     assert refused.returncode != 0 and "no policy 'apf_loose'" in refused.stderr
     dropped = tmp_path / "dropped.json"
-    result = subprocess.run([sys.executable, str(script), str(dropped), str(out), "--drop",
-                             "ctl_seed2"], capture_output=True, text=True, timeout=120)
+    result = run_script(script, str(dropped), str(out), "--drop", "ctl_seed2")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "ctl_seed2" not in json.loads(dropped.read_text())["metrics"]
     kept = json.loads(dropped.read_text())["over_seeds"]["ctl (2 seeds)"]["6"]["F1_arrival_rate"]
     assert abs(kept["mean"] - (f1[0] + f1[1]) / 2) < 1e-12
-    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(out),
-                              "--drop", "ctl_seed9"], capture_output=True, text=True, timeout=120)
+    refused = run_script(script, str(tmp_path / "no.json"), str(out), "--drop", "ctl_seed9")
     assert refused.returncode != 0 and "--drop ['ctl_seed9']: no such policy label" in refused.stderr
     # --substitute: base_seed1's metrics stand in for ctl_seed2's, in ctl's group
     substituted = tmp_path / "substituted.json"
-    result = subprocess.run([sys.executable, str(script), str(substituted), str(out), str(base),
-                             "--substitute", "ctl_seed2=base_seed1"], capture_output=True,
-                            text=True, timeout=120)
+    result = run_script(script, str(substituted), str(out), str(base), "--substitute",
+                        "ctl_seed2=base_seed1")
     assert result.returncode == 0, result.stderr[-3000:]
     payload = json.loads(substituted.read_text())
     assert "base_seed1" not in payload["metrics"]
@@ -201,14 +217,12 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     assert abs(summary["mean"] - (f1[0] + f1[1] + base_f1[1]) / 3) < 1e-12
     for bad, named in [("ctl_seed2=base_seed7", "--substitute ['base_seed7']: no such policy"),
                        ("ctl_seed2", "'ctl_seed2' is not LABEL=REPLACEMENT")]:
-        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
-                                  str(out), str(base), "--substitute", bad],
-                                 capture_output=True, text=True, timeout=120)
+        refused = run_script(script, str(tmp_path / "no.json"), str(out), str(base),
+                             "--substitute", bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
 
     other = run("other", ["ctl_seed3=apf_tight"], episodes=10)
-    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), str(first),
-                              str(other)], capture_output=True, text=True, timeout=120)
+    refused = run_script(script, str(tmp_path / "no.json"), str(first), str(other))
     assert refused.returncode != 0 and "protocol" in refused.stderr
     assert not (tmp_path / "no.json").exists()
 
@@ -221,7 +235,6 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     import json
     import math
     import shutil
-    from pathlib import Path
 
     from flock_torchrl.metrics import fisher_exact_test, rank_sum_test
 
@@ -231,10 +244,8 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     labels = {**{f"pp_seed{s}": runs / f"bcddpg_c256pp_m6_seed{s}" for s in range(6)},
               **{f"ddpg_seed{s}": runs / f"ddpg_avg_m6_seed{s}" for s in range(6)}}
     out = tmp_path / "onset.json"
-    result = subprocess.run([sys.executable, str(script), str(out),
-                             *[f"{label}={run}" for label, run in labels.items()],
-                             "--compare", "pp", "ddpg"], capture_output=True, text=True,
-                            timeout=120)
+    result = run_script(script, str(out), *[f"{label}={run}" for label, run in labels.items()],
+                        "--compare", "pp", "ddpg", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     payload = json.loads(out.read_text())
 
@@ -253,10 +264,9 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     assert comparison["p_less"] == rank_sum_test(onsets["pp"], onsets["ddpg"])["p_less"]
     assert "late" not in comparison and "late" not in payload["groups"]["pp"]
     # late by 0.61M frames: DDPG seeds 1 (onset 0.80M) and 5 (none), no penalty seed
-    late = subprocess.run([sys.executable, str(script), str(out), "--late-by", "610000",
-                           *[f"{label}={run}" for label, run in labels.items()],
-                           "--compare", "pp", "ddpg"], capture_output=True, text=True,
-                          timeout=120)
+    late = run_script(script, str(out), "--late-by", "610000",
+                      *[f"{label}={run}" for label, run in labels.items()], "--compare", "pp",
+                      "ddpg")
     assert late.returncode == 0, late.stderr[-3000:]
     late_payload = json.loads(out.read_text())
     late_runs = {name: sum(onsets[name][s] > 610_000 for s in range(6)) for name in onsets}
@@ -266,13 +276,11 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     for extra, message in ((["--late-by", "0"], "--late-by 0 must be a positive frame count"),
                            (["--late-by", "400000", "--horizon", "350000"],
                             "--late-by 400000 is past --horizon 350000")):
-        wrong = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), *extra,
-                                f"pp_seed0={labels['pp_seed0']}"], capture_output=True,
-                               text=True, timeout=120)
+        wrong = run_script(script, str(tmp_path / "no.json"), *extra,
+                           f"pp_seed0={labels['pp_seed0']}")
         assert wrong.returncode != 0 and message in wrong.stderr
-    early = subprocess.run([sys.executable, str(script), str(out), "--horizon", "350000",
-                            *[f"{label}={run}" for label, run in labels.items()]],
-                           capture_output=True, text=True, timeout=120)
+    early = run_script(script, str(out), "--horizon", "350000",
+                       *[f"{label}={run}" for label, run in labels.items()])
     assert early.returncode == 0, early.stderr[-3000:]
     runs_early = json.loads(out.read_text())["runs"]
     assert {label: run["onset_frame"] for label, run in runs_early.items()} == {
@@ -291,33 +299,27 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
         return folder
 
     cut = copy_logs_up_to(labels["ddpg_seed5"], tmp_path / "ddpg_cut", 200_000)
-    refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
-                              f"pp_seed0={labels['pp_seed0']}", f"ddpg_seed5={cut}",
-                              "--compare", "pp", "ddpg"], capture_output=True, text=True,
-                             timeout=120)
+    refused = run_script(script, str(tmp_path / "no.json"), f"pp_seed0={labels['pp_seed0']}",
+                         f"ddpg_seed5={cut}", "--compare", "pp", "ddpg")
     assert refused.returncode != 0 and "ddpg_seed5 never arrived but stopped at" in refused.stderr
-    refused_late = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
-                                   f"ddpg_seed5={cut}", "--late-by", "610000"],
-                                  capture_output=True, text=True, timeout=120)
+    refused_late = run_script(script, str(tmp_path / "no.json"), f"ddpg_seed5={cut}", "--late-by",
+                              "610000")
     assert refused_late.returncode != 0 and (
         "--late-by 610000: ddpg_seed5 never arrived but stopped at 150528 frames, before its "
         "evaluation due at 200704" in refused_late.stderr)
     # stopped at its evaluation of 602112 frames, the last before 610000: late by 610000, and
     # not known to be late by 652288, when its next evaluation was due
     stopped = copy_logs_up_to(labels["ddpg_seed5"], tmp_path / "ddpg_stopped", 610_000)
-    kept = subprocess.run([sys.executable, str(script), str(out), f"ddpg_seed5={stopped}",
-                           "--late-by", "610000"], capture_output=True, text=True, timeout=120)
+    kept = run_script(script, str(out), f"ddpg_seed5={stopped}", "--late-by", "610000")
     assert kept.returncode == 0, kept.stderr[-3000:]
     kept_run = json.loads(out.read_text())["runs"]["ddpg_seed5"]
     assert (kept_run["last_frame"], kept_run["evaluation_every"]) == (602112, 50176)
     assert json.loads(out.read_text())["groups"]["ddpg"]["late"] == 1
-    past = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
-                           f"ddpg_seed5={stopped}", "--late-by", "652288"],
-                          capture_output=True, text=True, timeout=120)
+    past = run_script(script, str(tmp_path / "no.json"), f"ddpg_seed5={stopped}", "--late-by",
+                      "652288")
     assert past.returncode != 0 and "before its evaluation due at 652288" in past.stderr
     assert not (tmp_path / "no.json").exists()
-    bad = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), "pp_seed0"],
-                         capture_output=True, text=True, timeout=120)
+    bad = run_script(script, str(tmp_path / "no.json"), "pp_seed0")
     assert bad.returncode != 0 and "['pp_seed0']: each run is LABEL=RUN_DIR" in bad.stderr
 
 
@@ -328,7 +330,6 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
     without a window is refused before anything flies."""
     import importlib.util
     import json
-    from pathlib import Path
 
     from flock_torchrl.checkpoint import load_trained_policy
     from flock_torchrl.envs import FlockingEnv, with_neighbour_history
@@ -372,9 +373,8 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
         assert not torch.equal(actions[variant].get(("agents", "action")), base), variant
 
     out = tmp_path / "ablation.json"
-    result = subprocess.run([sys.executable, str(script), str(actor_path), "--episodes", "8",
-                             "--obstacles", "6", "--out", str(out)],
-                            capture_output=True, text=True, timeout=300)
+    result = run_script(script, str(actor_path), "--episodes", "8", "--obstacles", "6", "--out",
+                        str(out), in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     row = json.loads(out.read_text())["policies"][str(actor_path)]["6"]
     assert set(row) == set(ablation.VARIANTS)
@@ -386,19 +386,15 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
     for variant in ("past_zeroed", "present_repeated"):
         assert change[variant]["F1"]["n"] == 1
         assert change[variant]["F1"]["mean"] == round(row[variant]["F1"] - row["window"]["F1"], 4)
-    summarized = subprocess.run([sys.executable, str(script), "--summarize", str(out),
-                                 "--group", "sig03=sig03", "--group", "all="],
-                                capture_output=True, text=True, timeout=120)
+    summarized = run_script(script, "--summarize", str(out), "--group", "sig03=sig03", "--group",
+                            "all=")
     assert summarized.returncode != 0 and "NAME=SUBSTRING" in summarized.stderr
-    summarized = subprocess.run([sys.executable, str(script), "--summarize", str(out),
-                                 "--group", "sig03=sig03"],
-                                capture_output=True, text=True, timeout=120)
+    summarized = run_script(script, "--summarize", str(out), "--group", "sig03=sig03")
     assert summarized.returncode == 0, summarized.stderr[-3000:]
     assert json.loads(out.read_text())["change"] == {"sig03": {"6": change}}
     ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
-    refused = subprocess.run([sys.executable, str(script), str(actor_path), str(ddpg),
-                              "--episodes", "2", "--out", str(tmp_path / "refused.json")],
-                             capture_output=True, text=True, timeout=300)
+    refused = run_script(script, str(actor_path), str(ddpg), "--episodes", "2", "--out",
+                         str(tmp_path / "refused.json"))
     assert refused.returncode != 0 and "reads no neighbour window" in refused.stderr
     assert str(ddpg) in refused.stderr and not (tmp_path / "refused.json").exists()
 
@@ -410,7 +406,6 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
     stages and sizes that do not match the stages are refused."""
     import json
     import math
-    from pathlib import Path
 
     from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test, welch_test
 
@@ -428,12 +423,11 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
     stage2.write_text(json.dumps(relabelled))
     out = tmp_path / "combined.json"
 
-    def run(*args, out=out):
-        return subprocess.run([sys.executable, str(script), str(out), *map(str, args)],
-                              capture_output=True, text=True, timeout=120)
+    def run(*args, out=out, in_process=True):
+        return run_script(script, out, *args, in_process=in_process)
 
     result = run("--stage", stage1, "--stage", stage2, "--sizes", 6, 6, "--compare", *groups,
-                 "--against", groups[0], "apf_tight")
+                 "--against", groups[0], "apf_tight", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     tests = json.loads(out.read_text())["tests"]
 
@@ -484,7 +478,6 @@ def test_late_vs_final_splits_the_evaluated_runs_by_their_onset(tmp_path):
     policy are listed, the test is the rank-sum test of the two groups, and inputs that cannot
     say which runs were late are refused."""
     import json
-    from pathlib import Path
 
     from flock_torchrl.metrics import rank_sum_test
 
@@ -500,11 +493,11 @@ def test_late_vs_final_splits_the_evaluated_runs_by_their_onset(tmp_path):
     metrics.write_text(json.dumps(relabelled))
     out = tmp_path / "late.json"
 
-    def run(*args, onsets=onsets):
-        return subprocess.run([sys.executable, str(script), str(out), str(onsets), str(metrics),
-                               *args], capture_output=True, text=True, timeout=120)
+    def run(*args, onsets=onsets, in_process=True):
+        return run_script(script, out, onsets, metrics, *args, in_process=in_process)
 
-    result = run(*(arg for a, b in policies.items() for arg in ("--pair", f"{a}={b}")))
+    result = run(*(arg for a, b in policies.items() for arg in ("--pair", f"{a}={b}")),
+                 in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads(out.read_text())
 
@@ -543,7 +536,6 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
     screen; the p is the binomial tail at one half, and bad pairs are refused by name."""
     import json
     import math
-    from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "paired_sign_test.py"
@@ -551,9 +543,8 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
              for s in (12, 13, 14)]
     pairs = [f"bcddpg_c256pp_margin25_seed{s}=ddpg_margin25_seed{s}" for s in (12, 13, 14)]
     out = tmp_path / "sign.json"
-    result = subprocess.run([sys.executable, str(script), str(out), *map(str, files),
-                             *[arg for p in pairs for arg in ("--pair", p)]],
-                            capture_output=True, text=True, timeout=120)
+    result = run_script(script, str(out), *map(str, files),
+                        *[arg for p in pairs for arg in ("--pair", p)], in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     per_m = json.loads(out.read_text())["per_m"]
     assert sorted(per_m) == ["10", "5", "6", "7", "8", "9"]
@@ -568,9 +559,7 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
     assert f"M=6: {per_m['6']['wins']} of 3 pairs" in result.stdout
     for bad, named in [("ddpg_margin25_seed12=ddpg_margin25_seed99", "['ddpg_margin25_seed99']"),
                        ("ddpg_margin25_seed12", "is not A=B")]:
-        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"),
-                                  str(files[0]), "--pair", bad], capture_output=True, text=True,
-                                 timeout=120)
+        refused = run_script(script, str(tmp_path / "no.json"), str(files[0]), "--pair", bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
     assert not (tmp_path / "no.json").exists()
 
@@ -580,14 +569,12 @@ def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
     restarts the three that had no onset by then (seeds 1 and 9 started at 0.80M and 0.75M,
     seed 5 never); a bad --at or run folder is refused."""
     import json
-    from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "restart_rule_census.py"
     runs = [f"ddpg_seed{s}={root}/results/recipes/runs/ddpg_avg_m6_seed{s}" for s in range(10)]
     out = tmp_path / "census.json"
-    result = subprocess.run([sys.executable, str(script), str(out), *runs, "--at", "610304"],
-                            capture_output=True, text=True, timeout=120)
+    result = run_script(script, str(out), *runs, "--at", "610304", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     census = json.loads(out.read_text())
     restarted = census["groups"]["ddpg"]["restarted"]
@@ -601,6 +588,5 @@ def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
                         "--at 3000000 must be in (0, --total 2000000)"),
                        ([runs[0], "ddpg_seed0=/no/such/run", "--at", "610304"],
                         "existing folder")]:
-        refused = subprocess.run([sys.executable, str(script), str(tmp_path / "no.json"), *bad],
-                                 capture_output=True, text=True, timeout=120)
+        refused = run_script(script, str(tmp_path / "no.json"), *bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
