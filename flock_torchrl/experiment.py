@@ -159,7 +159,26 @@ class Experiment:
             progress.close()
         checkpointer.save()
         self.collector.shutdown()
+        if (note := self._early_tight_actor_note()) is not None:
+            tqdm.write(note)
         return {**last, **counters, "stopped_by": self._stop_signal}
+
+    def _early_tight_actor_note(self) -> str | None:
+        """The F7 limit's hazard, named: `policy_best.pt` kept for its F7 from an evaluation below
+        `experiment.onset_f1` (often one from before learning) while another reached it."""
+        exp, counters = self.cfg.experiment, self.counters
+        if exp.select_best_max_f7 is None or not counters.get("best_eval_tight", False) \
+                or "best_f1_score" not in counters:
+            return None
+        kept, best = counters["best_eval_score"], counters["best_f1_score"]
+        if not kept < exp.onset_f1 <= best:
+            return None
+        return (f"flock-train: policy_best.pt is the actor of the evaluation at "
+                f"{counters['best_eval_frames']} frames (F1 {kept:.3f}), kept for its F7 within "
+                f"experiment.select_best_max_f7={exp.select_best_max_f7}: no evaluation with F1 >= "
+                f"experiment.onset_f1={exp.onset_f1} was within it. The best F1, {best:.3f} at "
+                f"{counters['best_f1_frames']} frames, is {BEST_F1_POLICY}; "
+                f"experiment.select_best_min_f1={exp.onset_f1} leaves such evaluations out")
 
     def _restart_without_onset(self) -> bool:
         """Start a new attempt when no periodic evaluation of this attempt reached F1 >=

@@ -407,8 +407,9 @@ def logged_evaluations(run_dir) -> list[tuple[int, float, float]]:
 
 def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path):
     """The F7 limit changes which actor is kept, not the training: with no evaluation within it
-    the best of all is kept; with the tightest evaluation's F7 as the limit, that one is; with a
-    minimum F1 above that evaluation's, the best of all again."""
+    the best of all is kept; with the tightest evaluation's F7 as the limit, that one is (named
+    when its F1 is below experiment.onset_f1 and the best's is not); with a minimum F1 above that
+    evaluation's, the best of all again."""
     every_128 = "experiment.eval_every_frames=128"
     loose = Experiment(train_config(every_128, "experiment.select_best_max_f7=1e-9"),
                        tmp_path / "none_tight")
@@ -435,6 +436,17 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
             for run, name in (("none_tight", "policy_best.pt"), ("tightest", "policy_best_f1.pt"))]
     for name, value in kept[0].items():
         assert torch.equal(value, kept[1][name]), name
+    # the run names a kept actor below experiment.onset_f1 when the best is not: not here (no
+    # evaluation arrived), but with the best at F1 0.9 it would
+    assert max(e[1] for e in evaluations) < tight.cfg.experiment.onset_f1
+    assert tight._early_tight_actor_note() is None
+    tight.counters.update(best_f1_score=0.9, best_f1_frames=1024)
+    assert tight._early_tight_actor_note().endswith(
+        f"policy_best.pt is the actor of the evaluation at {tight.counters['best_eval_frames']} "
+        f"frames (F1 {tight.counters['best_eval_score']:.3f}), kept for its F7 within experiment."
+        f"select_best_max_f7={tightest[2]}: no evaluation with F1 >= experiment.onset_f1=0.1 was "
+        f"within it. The best F1, 0.900 at 1024 frames, is policy_best_f1.pt; "
+        f"experiment.select_best_min_f1=0.1 leaves such evaluations out")
     above_within = max(e[1] for e in within) + 0.01
     assert above_within <= 1  # so a minimum F1 can leave every tight evaluation out
     learned = Experiment(train_config(every_128, limit,
