@@ -173,7 +173,7 @@ class Experiment:
         kept, best = counters["best_eval_score"], counters["best_f1_score"]
         if not kept < exp.onset_f1 <= best:
             return None
-        return (f"flock-train: policy_best.pt is the actor of the evaluation at "
+        return (f"flock-train: {BEST_POLICY} is the actor of the evaluation at "
                 f"{counters['best_eval_frames']} frames (F1 {kept:.3f}), kept for its F7 within "
                 f"experiment.select_best_max_f7={exp.select_best_max_f7}: no evaluation with F1 >= "
                 f"experiment.onset_f1={exp.onset_f1} was within it. The best F1, {best:.3f} at "

@@ -98,7 +98,7 @@ def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
 
     script = Path(__file__).resolve().parents[1] / "launch" / "collision_causes.py"
     out = tmp_path / "causes.json"
-    result = run_script(script, str(out), "apf_tight", "--episodes", "40", "--obstacles", "6",
+    result = run_script(script, out, "apf_tight", "--episodes", "40", "--obstacles", "6",
                         "10", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     rows = json.loads(out.read_text())["policies"]["apf_tight"]
@@ -118,8 +118,8 @@ def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_p
     script = root / "launch" / "proposal_saturation.py"
     actor = root / "results/recipes/bcddpg_c256_m6_seed1_best.pt"
     out = tmp_path / "saturation.json"
-    result = run_script(script, str(actor), "--episodes", "8", "--obstacles", "6", "--ablate",
-                        "--out", str(out), in_process=False)
+    result = run_script(script, actor, "--episodes", "8", "--obstacles", "6", "--ablate",
+                        "--out", out, in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     row = json.loads(out.read_text())["policies"][str(actor)]["6"]
     for component in ("speed", "steer"):
@@ -131,7 +131,7 @@ def test_proposal_saturation_script_finds_the_constant_neighbour_sub_actor(tmp_p
     assert abs(row["a_neighbours"]["F1_held_at_mean"] - row["F1"]) <= 0.05
     assert row["a_obstacles"]["F1_held_at_mean"] < row["F1"] - 0.3
     ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
-    refused = run_script(script, str(ddpg), "--episodes", "2")
+    refused = run_script(script, ddpg, "--episodes", "2")
     assert refused.returncode != 0 and "has no sub-actors" in refused.stderr
 
 
@@ -153,7 +153,7 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     second = run("second", ["ctl_seed2=olfati_saber", "apf_tight"])
     script = Path(__file__).resolve().parents[1] / "launch" / "merge_seed_reports.py"
     out = tmp_path / "merged.json"
-    result = run_script(script, str(out), str(first), str(second), in_process=False)
+    result = run_script(script, out, first, second, in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     merged = json.loads(out.read_text())
     per_seed = [json.loads(path.read_text())["metrics"] for path in (first, second)]
@@ -167,7 +167,7 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     # a merged file merges again, and --compare tests one seed group against another
     base = run("base", ["base_seed0=apf_spread", "base_seed1=olfati_saber", "apf_tight"])
     compared = tmp_path / "compared.json"
-    result = run_script(script, str(compared), str(out), str(base), "--compare", "ctl", "base",
+    result = run_script(script, compared, out, base, "--compare", "ctl", "base",
                         "--against", "ctl", "apf_tight", "--threshold", "ctl", "F1_arrival_rate",
                         "0.5")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -183,30 +183,30 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     for threshold, named in ((["ctl", "F1", "0.5"], "no metric 'F1'"),
                              (["ctl", "F1_arrival_rate", "half"], "--threshold: could not convert"),
                              (["ctl", "F1_arrival_rate", "nan"], "the value must be finite")):
-        refused = run_script(script, str(tmp_path / "no.json"), str(out), "--threshold", *threshold)
+        refused = run_script(script, tmp_path / "no.json", out, "--threshold", *threshold)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-500:]
     base_f1 = [json.loads((tmp_path / "base/metrics.json").read_text())["metrics"][label]["6"]
                ["F1_arrival_rate"]["mean"] for label in ("base_seed0", "base_seed1")]
     assert test["n_a"] == 3 and test["n_b"] == 2
     assert abs(test["difference"] - (sum(f1) / 3 - sum(base_f1) / 2)) < 1e-12
     assert "F1, ctl vs base" in result.stdout
-    refused = run_script(script, str(tmp_path / "no.json"), str(out), "--compare", "ctl",
+    refused = run_script(script, tmp_path / "no.json", out, "--compare", "ctl",
                          "apf_tight")
     assert refused.returncode != 0 and "'apf_tight' needs at least two seeds" in refused.stderr
-    refused = run_script(script, str(tmp_path / "no.json"), str(out), "--against", "ctl",
+    refused = run_script(script, tmp_path / "no.json", out, "--against", "ctl",
                          "apf_loose")
     assert refused.returncode != 0 and "no policy 'apf_loose'" in refused.stderr
     dropped = tmp_path / "dropped.json"
-    result = run_script(script, str(dropped), str(out), "--drop", "ctl_seed2")
+    result = run_script(script, dropped, out, "--drop", "ctl_seed2")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "ctl_seed2" not in json.loads(dropped.read_text())["metrics"]
     kept = json.loads(dropped.read_text())["over_seeds"]["ctl (2 seeds)"]["6"]["F1_arrival_rate"]
     assert abs(kept["mean"] - (f1[0] + f1[1]) / 2) < 1e-12
-    refused = run_script(script, str(tmp_path / "no.json"), str(out), "--drop", "ctl_seed9")
+    refused = run_script(script, tmp_path / "no.json", out, "--drop", "ctl_seed9")
     assert refused.returncode != 0 and "--drop ['ctl_seed9']: no such policy label" in refused.stderr
     # --substitute: base_seed1's metrics stand in for ctl_seed2's, in ctl's group
     substituted = tmp_path / "substituted.json"
-    result = run_script(script, str(substituted), str(out), str(base), "--substitute",
+    result = run_script(script, substituted, out, base, "--substitute",
                         "ctl_seed2=base_seed1")
     assert result.returncode == 0, result.stderr[-3000:]
     payload = json.loads(substituted.read_text())
@@ -217,12 +217,12 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     assert abs(summary["mean"] - (f1[0] + f1[1] + base_f1[1]) / 3) < 1e-12
     for bad, named in [("ctl_seed2=base_seed7", "--substitute ['base_seed7']: no such policy"),
                        ("ctl_seed2", "'ctl_seed2' is not LABEL=REPLACEMENT")]:
-        refused = run_script(script, str(tmp_path / "no.json"), str(out), str(base),
+        refused = run_script(script, tmp_path / "no.json", out, base,
                              "--substitute", bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
 
     other = run("other", ["ctl_seed3=apf_tight"], episodes=10)
-    refused = run_script(script, str(tmp_path / "no.json"), str(first), str(other))
+    refused = run_script(script, tmp_path / "no.json", first, other)
     assert refused.returncode != 0 and "protocol" in refused.stderr
     assert not (tmp_path / "no.json").exists()
 
@@ -244,7 +244,7 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     labels = {**{f"pp_seed{s}": runs / f"bcddpg_c256pp_m6_seed{s}" for s in range(6)},
               **{f"ddpg_seed{s}": runs / f"ddpg_avg_m6_seed{s}" for s in range(6)}}
     out = tmp_path / "onset.json"
-    result = run_script(script, str(out), *[f"{label}={run}" for label, run in labels.items()],
+    result = run_script(script, out, *[f"{label}={run}" for label, run in labels.items()],
                         "--compare", "pp", "ddpg", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     payload = json.loads(out.read_text())
@@ -264,7 +264,7 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     assert comparison["p_less"] == rank_sum_test(onsets["pp"], onsets["ddpg"])["p_less"]
     assert "late" not in comparison and "late" not in payload["groups"]["pp"]
     # late by 0.61M frames: DDPG seeds 1 (onset 0.80M) and 5 (none), no penalty seed
-    late = run_script(script, str(out), "--late-by", "610000",
+    late = run_script(script, out, "--late-by", "610000",
                       *[f"{label}={run}" for label, run in labels.items()], "--compare", "pp",
                       "ddpg")
     assert late.returncode == 0, late.stderr[-3000:]
@@ -276,10 +276,10 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     for extra, message in ((["--late-by", "0"], "--late-by 0 must be a positive frame count"),
                            (["--late-by", "400000", "--horizon", "350000"],
                             "--late-by 400000 is past --horizon 350000")):
-        wrong = run_script(script, str(tmp_path / "no.json"), *extra,
+        wrong = run_script(script, tmp_path / "no.json", *extra,
                            f"pp_seed0={labels['pp_seed0']}")
         assert wrong.returncode != 0 and message in wrong.stderr
-    early = run_script(script, str(out), "--horizon", "350000",
+    early = run_script(script, out, "--horizon", "350000",
                        *[f"{label}={run}" for label, run in labels.items()])
     assert early.returncode == 0, early.stderr[-3000:]
     runs_early = json.loads(out.read_text())["runs"]
@@ -299,10 +299,10 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
         return folder
 
     cut = copy_logs_up_to(labels["ddpg_seed5"], tmp_path / "ddpg_cut", 200_000)
-    refused = run_script(script, str(tmp_path / "no.json"), f"pp_seed0={labels['pp_seed0']}",
+    refused = run_script(script, tmp_path / "no.json", f"pp_seed0={labels['pp_seed0']}",
                          f"ddpg_seed5={cut}", "--compare", "pp", "ddpg")
     assert refused.returncode != 0 and "ddpg_seed5 never arrived but stopped at" in refused.stderr
-    refused_late = run_script(script, str(tmp_path / "no.json"), f"ddpg_seed5={cut}", "--late-by",
+    refused_late = run_script(script, tmp_path / "no.json", f"ddpg_seed5={cut}", "--late-by",
                               "610000")
     assert refused_late.returncode != 0 and (
         "--late-by 610000: ddpg_seed5 never arrived but stopped at 150528 frames, before its "
@@ -310,16 +310,16 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     # stopped at its evaluation of 602112 frames, the last before 610000: late by 610000, and
     # not known to be late by 652288, when its next evaluation was due
     stopped = copy_logs_up_to(labels["ddpg_seed5"], tmp_path / "ddpg_stopped", 610_000)
-    kept = run_script(script, str(out), f"ddpg_seed5={stopped}", "--late-by", "610000")
+    kept = run_script(script, out, f"ddpg_seed5={stopped}", "--late-by", "610000")
     assert kept.returncode == 0, kept.stderr[-3000:]
     kept_run = json.loads(out.read_text())["runs"]["ddpg_seed5"]
     assert (kept_run["last_frame"], kept_run["evaluation_every"]) == (602112, 50176)
     assert json.loads(out.read_text())["groups"]["ddpg"]["late"] == 1
-    past = run_script(script, str(tmp_path / "no.json"), f"ddpg_seed5={stopped}", "--late-by",
+    past = run_script(script, tmp_path / "no.json", f"ddpg_seed5={stopped}", "--late-by",
                       "652288")
     assert past.returncode != 0 and "before its evaluation due at 652288" in past.stderr
     assert not (tmp_path / "no.json").exists()
-    bad = run_script(script, str(tmp_path / "no.json"), "pp_seed0")
+    bad = run_script(script, tmp_path / "no.json", "pp_seed0")
     assert bad.returncode != 0 and "['pp_seed0']: each run is LABEL=RUN_DIR" in bad.stderr
 
 
@@ -373,8 +373,8 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
         assert not torch.equal(actions[variant].get(("agents", "action")), base), variant
 
     out = tmp_path / "ablation.json"
-    result = run_script(script, str(actor_path), "--episodes", "8", "--obstacles", "6", "--out",
-                        str(out), in_process=False)
+    result = run_script(script, actor_path, "--episodes", "8", "--obstacles", "6", "--out",
+                        out, in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     row = json.loads(out.read_text())["policies"][str(actor_path)]["6"]
     assert set(row) == set(ablation.VARIANTS)
@@ -386,15 +386,15 @@ def test_history_ablation_script_replaces_only_the_past_of_the_window(tmp_path):
     for variant in ("past_zeroed", "present_repeated"):
         assert change[variant]["F1"]["n"] == 1
         assert change[variant]["F1"]["mean"] == round(row[variant]["F1"] - row["window"]["F1"], 4)
-    summarized = run_script(script, "--summarize", str(out), "--group", "sig03=sig03", "--group",
+    summarized = run_script(script, "--summarize", out, "--group", "sig03=sig03", "--group",
                             "all=")
     assert summarized.returncode != 0 and "NAME=SUBSTRING" in summarized.stderr
-    summarized = run_script(script, "--summarize", str(out), "--group", "sig03=sig03")
+    summarized = run_script(script, "--summarize", out, "--group", "sig03=sig03")
     assert summarized.returncode == 0, summarized.stderr[-3000:]
     assert json.loads(out.read_text())["change"] == {"sig03": {"6": change}}
     ddpg = root / "results/recipes/ddpg_avg_m6_seed0_best.pt"
-    refused = run_script(script, str(actor_path), str(ddpg), "--episodes", "2", "--out",
-                         str(tmp_path / "refused.json"))
+    refused = run_script(script, actor_path, ddpg, "--episodes", "2", "--out",
+                         tmp_path / "refused.json")
     assert refused.returncode != 0 and "reads no neighbour window" in refused.stderr
     assert str(ddpg) in refused.stderr and not (tmp_path / "refused.json").exists()
 
@@ -543,7 +543,7 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
              for s in (12, 13, 14)]
     pairs = [f"bcddpg_c256pp_margin25_seed{s}=ddpg_margin25_seed{s}" for s in (12, 13, 14)]
     out = tmp_path / "sign.json"
-    result = run_script(script, str(out), *map(str, files),
+    result = run_script(script, out, *files,
                         *[arg for p in pairs for arg in ("--pair", p)], in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     per_m = json.loads(out.read_text())["per_m"]
@@ -559,7 +559,7 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
     assert f"M=6: {per_m['6']['wins']} of 3 pairs" in result.stdout
     for bad, named in [("ddpg_margin25_seed12=ddpg_margin25_seed99", "['ddpg_margin25_seed99']"),
                        ("ddpg_margin25_seed12", "is not A=B")]:
-        refused = run_script(script, str(tmp_path / "no.json"), str(files[0]), "--pair", bad)
+        refused = run_script(script, tmp_path / "no.json", files[0], "--pair", bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
     assert not (tmp_path / "no.json").exists()
 
@@ -574,7 +574,7 @@ def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
     script = root / "launch" / "restart_rule_census.py"
     runs = [f"ddpg_seed{s}={root}/results/recipes/runs/ddpg_avg_m6_seed{s}" for s in range(10)]
     out = tmp_path / "census.json"
-    result = run_script(script, str(out), *runs, "--at", "610304", in_process=False)
+    result = run_script(script, out, *runs, "--at", "610304", in_process=False)
     assert result.returncode == 0, result.stderr[-3000:]
     census = json.loads(out.read_text())
     restarted = census["groups"]["ddpg"]["restarted"]
@@ -588,5 +588,5 @@ def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
                         "--at 3000000 must be in (0, --total 2000000)"),
                        ([runs[0], "ddpg_seed0=/no/such/run", "--at", "610304"],
                         "existing folder")]:
-        refused = run_script(script, str(tmp_path / "no.json"), *bad)
+        refused = run_script(script, tmp_path / "no.json", *bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
