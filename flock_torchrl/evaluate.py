@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -20,8 +19,8 @@ from flock_torchrl import CONF_DIR
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import POLICY_NAMES, make_policy
-from flock_torchrl.report import (over_seeds, plot_metrics_vs_obstacles, plot_scene_trajectories,
-                                  write_report)
+from flock_torchrl.report import plot_metrics_vs_obstacles, plot_scene_trajectories, write_report
+from flock_torchrl.results import over_seeds, write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
@@ -198,24 +197,6 @@ def save_memmap(td, path: Path) -> None:
     td.memmap(tmp)
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
-
-
-def write_json_atomic(path: Path, payload: dict) -> None:
-    """Write JSON (NaN as null) through a temporary file, so a crash never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_nan_to_none(payload), indent=2, allow_nan=False))
-    os.replace(tmp, path)
-
-
-def _nan_to_none(value):
-    if isinstance(value, dict):
-        return {k: _nan_to_none(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_nan_to_none(v) for v in value]
-    if isinstance(value, float) and value != value:
-        return None
-    return value
 
 
 def evaluate_trained(train_cfg, run_dir: Path) -> dict:

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import math
-import re
 from pathlib import Path
 
-import torch
 
 import matplotlib
 
@@ -15,8 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-from flock_torchrl.metrics import (  # noqa: E402
-    METRIC_LABELS, METRIC_NAMES, one_sample_t_test, summarize, welch_test)
+from flock_torchrl.results import METRIC_LABELS, METRIC_NAMES  # noqa: E402
 
 STATUS_MARKERS = {0: ("o", "tab:orange"), 1: ("*", "tab:green"), 2: ("x", "tab:red")}
 
@@ -43,115 +40,6 @@ def metrics_table(results: dict[str, dict[str, dict]], n_obstacles: str) -> str:
         rows.append(f"| {policy} | " + " | ".join(_fmt(metrics.get(m)) for m in METRIC_NAMES)
                     + " |")
     return "\n".join(rows)
-
-
-SEED_LABEL = re.compile(r"^(?P<name>.+)_seed(?P<seed>\d+)$")
-
-
-def over_seeds(results: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
-    """Policies evaluated under several seeds (labels `<name>_seed<k>`, at least two): per M and
-    metric, the mean over seeds of the per-seed means and its 95 % Student-t interval."""
-    out = {}
-    for name, labels in seed_groups(results).items():
-        if len(labels) < 2:
-            continue
-        out[f"{name} ({len(labels)} seeds)"] = {
-            m: {metric: summarize(torch.tensor([_mean_or_nan(results[label][m].get(metric))
-                                                for label in labels], dtype=torch.float64))
-                for metric in METRIC_NAMES}
-            for m in results[labels[0]]}
-    return out
-
-
-def seed_groups(results: dict[str, dict[str, dict]]) -> dict[str, list[str]]:
-    """The labels `<name>_seed<k>` of `results`, grouped by name."""
-    groups: dict[str, list[str]] = {}
-    for label in results:
-        match = SEED_LABEL.match(label)
-        if match:
-            groups.setdefault(match["name"], []).append(label)
-    return groups
-
-
-PROTOCOL_KEYS = ("seed", "episodes", "n_agents", "n_obstacles", "task")
-
-
-def eval_protocol(payload: dict) -> dict:
-    """The protocol of a flock-eval metrics.json (its config's layout seed, episodes, N, obstacle
-    counts and task) or of a file merged from such runs (its "protocol")."""
-    if "protocol" in payload:
-        return payload["protocol"]
-    return {k: payload["config"].get(k) for k in PROTOCOL_KEYS}
-
-
-def compare_seed_groups(results: dict[str, dict[str, dict]], name_a: str, name_b: str,
-                        metrics: tuple[str, ...] = METRIC_NAMES) -> dict[str, dict[str, dict]]:
-    """Per M and metric, Welch's t-test of the per-seed means of policy `name_a` against
-    `name_b` (labels `<name>_seed<k>`): the seed is the unit, each seed's mean one sample."""
-    groups = seed_groups(results)
-    for name in (name_a, name_b):
-        if len(groups.get(name, [])) < 2:
-            raise ValueError(f"compare_seed_groups: {name!r} needs at least two seeds, has "
-                             f"{groups.get(name, [])}; seed groups: {sorted(groups)}")
-    out: dict[str, dict[str, dict]] = {}
-    for m in results[groups[name_a][0]]:
-        out[m] = {}
-        for metric in metrics:
-            a = [_mean_or_nan(results[label][m].get(metric)) for label in groups[name_a]]
-            b = [_mean_or_nan(results[label][m].get(metric)) for label in groups[name_b]]
-            if any(math.isnan(v) for v in a + b) or (len(set(a)) == 1 and len(set(b)) == 1):
-                continue  # undefined, or both groups constant: no test
-            out[m][metric] = welch_test(a, b)
-    return out
-
-
-def seed_group_above_policy(results: dict[str, dict[str, dict]], name: str, policy: str,
-                            metrics: tuple[str, ...] = METRIC_NAMES) -> dict[str, dict[str, dict]]:
-    """Per M and metric, the one-sample t-test of the per-seed means of policy `name` (labels
-    `<name>_seed<k>`) against the mean of the fixed policy `policy` (a controller evaluated once,
-    such as apf_tight), with that mean as `reference`."""
-    if policy not in results:
-        raise ValueError(f"seed_group_above_policy: no policy {policy!r}; labels: "
-                         f"{sorted(results)}")
-    return _one_sample_tests(results, name, metrics, lambda m, metric: _mean_or_nan(
-        results[policy].get(m, {}).get(metric)))
-
-
-def seed_group_against_value(results: dict[str, dict[str, dict]], name: str, metric: str,
-                             value: float) -> dict[str, dict[str, dict]]:
-    """Per M, the one-sample t-test of the per-seed means of `metric` of policy `name` against
-    the fixed `value` (a target such as F1 0.95), with `p_less` beside `p_greater`."""
-    if metric not in METRIC_NAMES:
-        raise ValueError(f"seed_group_against_value: no metric {metric!r}; metrics: "
-                         f"{list(METRIC_NAMES)}")
-    out = _one_sample_tests(results, name, (metric,), lambda _m, _metric: value)
-    for per_metric in out.values():
-        for test in per_metric.values():
-            test["p_less"] = 1.0 - test["p_greater"]
-    return out
-
-
-def _one_sample_tests(results: dict[str, dict[str, dict]], name: str, metrics: tuple[str, ...],
-                      reference_of) -> dict[str, dict[str, dict]]:
-    labels = seed_groups(results).get(name, [])
-    if len(labels) < 2:
-        raise ValueError(f"{name!r} needs at least two seeds, has {labels}; seed groups: "
-                         f"{sorted(seed_groups(results))}")
-    out: dict[str, dict[str, dict]] = {}
-    for m in results[labels[0]]:
-        out[m] = {}
-        for metric in metrics:
-            values = [_mean_or_nan(results[label][m].get(metric)) for label in labels]
-            reference = reference_of(m, metric)
-            if any(math.isnan(v) for v in [*values, reference]) or len(set(values)) == 1:
-                continue  # undefined, or the seeds constant: no test
-            out[m][metric] = {**one_sample_t_test(values, reference), "reference": reference}
-    return out
-
-
-def _mean_or_nan(entry: dict | None) -> float:
-    value = None if entry is None else entry.get("mean")
-    return math.nan if value is None else float(value)
 
 
 def write_report(payload: dict, path: Path) -> None:

@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from flock_torchrl.report import over_seeds
+from flock_torchrl.results import over_seeds
 
 
 def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict, bool]]:

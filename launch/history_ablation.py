@@ -33,8 +33,9 @@ import torch
 from flock_torchrl.checkpoint import load_trained_policy
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY
-from flock_torchrl.evaluate import EvalConfig, layout_seed, write_json_atomic
+from flock_torchrl.evaluate import EvalConfig, layout_seed
 from flock_torchrl.metrics import evaluate_metrics, summarize
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 
 VARIANTS = ("window", "past_zeroed", "present_repeated")

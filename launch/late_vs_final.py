@@ -19,9 +19,8 @@ from pathlib import Path
 
 from learning_onset import is_late
 
-from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.metrics import rank_sum_test
-from flock_torchrl.report import SEED_LABEL
+from flock_torchrl.results import SEED_LABEL, write_json_atomic
+from flock_torchrl.stats import rank_sum_test
 
 
 def split(late: dict[str, float], on_time: dict[str, float]) -> dict:

@@ -26,9 +26,8 @@ import math
 import statistics
 from pathlib import Path
 
-from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.metrics import fisher_exact_test, rank_sum_test
-from flock_torchrl.report import SEED_LABEL
+from flock_torchrl.results import SEED_LABEL, write_json_atomic
+from flock_torchrl.stats import fisher_exact_test, rank_sum_test
 
 
 def _scalar(run: Path, name: str) -> list[tuple[int, float]]:

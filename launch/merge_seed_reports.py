@@ -29,9 +29,9 @@ import json
 import math
 from pathlib import Path
 
-from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.report import (compare_seed_groups, eval_protocol, over_seeds,
-                                  seed_group_above_policy, seed_group_against_value)
+from flock_torchrl.results import (compare_seed_groups, eval_protocol, over_seeds,
+                                   seed_group_above_policy, seed_group_against_value,
+                                   write_json_atomic)
 
 
 def merge(paths: list[Path], drop: tuple[str, ...] = (),

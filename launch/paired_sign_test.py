@@ -17,7 +17,7 @@ from __future__ import annotations
 from merge_seed_reports import label_pair, merge, metrics_parser, parse_metrics_args
 from scipy.stats import binomtest
 
-from flock_torchrl.evaluate import write_json_atomic
+from flock_torchrl.results import write_json_atomic
 
 
 def sign_test(metrics: dict, pairs: list[tuple[str, str]], metric: str) -> dict:

@@ -23,8 +23,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from flock_torchrl.checkpoint import load_trained_policy
 from flock_torchrl.dynamics import FLYING
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
-from flock_torchrl.evaluate import EvalConfig, layout_seed, write_json_atomic
+from flock_torchrl.evaluate import EvalConfig, layout_seed
 from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 
 SUB_ACTORS = ("a_target", "a_neighbours", "a_obstacles")

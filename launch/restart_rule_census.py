@@ -23,7 +23,7 @@ from pathlib import Path
 
 from learning_onset import _scalar, group_name
 
-from flock_torchrl.evaluate import write_json_atomic
+from flock_torchrl.results import write_json_atomic
 
 
 def census(run: Path, at: int, threshold: float, attempt_frames: int) -> dict:

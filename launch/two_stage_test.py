@@ -20,10 +20,9 @@ import argparse
 import json
 from pathlib import Path
 
-from flock_torchrl.evaluate import write_json_atomic
-from flock_torchrl.metrics import inverse_normal_combination
-from flock_torchrl.report import (compare_seed_groups, eval_protocol, seed_group_above_policy,
-                                  seed_groups)
+from flock_torchrl.results import (compare_seed_groups, eval_protocol, seed_group_above_policy,
+                                   seed_groups, write_json_atomic)
+from flock_torchrl.stats import inverse_normal_combination
 
 
 def stage_p_values(results: dict, kind: str, a: str, b: str, metric: str,

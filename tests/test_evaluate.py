@@ -9,7 +9,8 @@ from tensordict import TensorDict
 
 from flock_torchrl import CONF_DIR
 from flock_torchrl.evaluate import EvalConfigError, config_from_hydra, evaluate, load_policy
-from flock_torchrl.metrics import METRIC_NAMES, evaluate_metrics
+from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.results import METRIC_NAMES
 from flock_torchrl.task import TaskConfig
 
 
@@ -93,7 +94,7 @@ def test_flock_eval_command_runs_end_to_end(tmp_path):
 
 
 def test_policies_under_several_seeds_are_summarized_over_seeds():
-    from flock_torchrl.report import over_seeds
+    from flock_torchrl.results import over_seeds
 
     def entry(value):
         return {"mean": value, "ci95": 0.0, "low": value, "high": value, "n": 10}

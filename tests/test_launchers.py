@@ -141,7 +141,7 @@ def test_merge_seed_reports_joins_seeds_evaluated_in_two_runs(tmp_path):
     import json
 
     from flock_torchrl.evaluate import EvalConfig, evaluate
-    from flock_torchrl.metrics import one_sample_t_test
+    from flock_torchrl.stats import one_sample_t_test
 
     def run(name, policies, episodes=20):
         cfg = EvalConfig(policies=policies, n_obstacles=[6], episodes=episodes,
@@ -236,7 +236,7 @@ def test_learning_onset_script_reads_the_committed_training_logs(tmp_path):
     import math
     import shutil
 
-    from flock_torchrl.metrics import fisher_exact_test, rank_sum_test
+    from flock_torchrl.stats import fisher_exact_test, rank_sum_test
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "learning_onset.py"
@@ -407,7 +407,7 @@ def test_two_stage_test_combines_the_stages_of_the_committed_margin_study(tmp_pa
     import json
     import math
 
-    from flock_torchrl.metrics import inverse_normal_combination, one_sample_t_test, welch_test
+    from flock_torchrl.stats import inverse_normal_combination, one_sample_t_test, welch_test
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "two_stage_test.py"
@@ -479,7 +479,7 @@ def test_late_vs_final_splits_the_evaluated_runs_by_their_onset(tmp_path):
     say which runs were late are refused."""
     import json
 
-    from flock_torchrl.metrics import rank_sum_test
+    from flock_torchrl.stats import rank_sum_test
 
     root = Path(__file__).resolve().parents[1]
     script = root / "launch" / "late_vs_final.py"

@@ -1,6 +1,8 @@
 import json
 import math
 import statistics
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -8,20 +10,11 @@ from tensordict import TensorDict
 
 from flock_torchrl.dynamics import ARRIVED, COLLIDED, FLYING
 from flock_torchrl.envs import FlockingEnv
-from flock_torchrl.metrics import (
-    METRIC_NAMES,
-    aggregate,
-    collision_causes,
-    evaluate_metrics,
-    fisher_exact_test,
-    inverse_normal_combination,
-    one_sample_t_test,
-    per_episode_metrics,
-    student_t_quantile,
-    summarize,
-    rank_sum_test,
-    welch_test,
-)
+from flock_torchrl.metrics import (aggregate, collision_causes, evaluate_metrics,
+                                   per_episode_metrics, summarize)
+from flock_torchrl.results import METRIC_NAMES
+from flock_torchrl.stats import (fisher_exact_test, inverse_normal_combination, one_sample_t_test,
+                                 rank_sum_test, student_t_quantile, summarize_values, welch_test)
 from flock_torchrl.task import TaskConfig
 
 STATE_KEYS = (("agents", "pos"), ("agents", "vel"), ("agents", "status"),
@@ -166,24 +159,43 @@ def test_episodes_without_arrival_are_left_out_of_travel_and_arrival_time():
     assert summary["F6_arrival_time"]["mean"] == pytest.approx(2.0)
 
 
-def test_single_episode_has_no_interval():
-    summary = summarize(torch.tensor([0.4, math.nan]))
+# the episodes' summary (tensors) and the seeds' summary (plain numbers) give the same figures
+SUMMARIES = pytest.mark.parametrize("summary_of", [
+    lambda values: summarize(torch.tensor(values)), summarize_values], ids=["tensor", "list"])
+
+
+@SUMMARIES
+def test_single_episode_has_no_interval(summary_of):
+    summary = summary_of([0.4, math.nan])
     assert summary["n"] == 1 and summary["mean"] == pytest.approx(0.4)
     assert math.isnan(summary["ci95"]) and math.isnan(summary["low"])
 
 
-def test_no_episode_has_no_mean():
-    summary = summarize(torch.tensor([math.nan, math.nan]))
+@SUMMARIES
+def test_no_episode_has_no_mean(summary_of):
+    summary = summary_of([math.nan, math.nan])
     assert summary["n"] == 0 and math.isnan(summary["mean"])
 
 
-def test_interval_is_student_t_over_episodes():
-    summary = summarize(torch.tensor([1.0, 2.0, 3.0, 4.0, math.nan]))
+@SUMMARIES
+def test_interval_is_student_t_over_episodes(summary_of):
+    summary = summary_of([1.0, 2.0, 3.0, 4.0, math.nan])
     half_width = 3.182446 * math.sqrt(5 / 3) / math.sqrt(4)  # t_{0.975, 3} s / sqrt(n)
     assert summary["n"] == 4 and summary["mean"] == pytest.approx(2.5)
     assert summary["ci95"] == pytest.approx(half_width, rel=1e-5)
     assert summary["low"] == pytest.approx(2.5 - half_width, rel=1e-5)
     assert summary["high"] == pytest.approx(2.5 + half_width, rel=1e-5)
+
+
+def test_results_and_statistics_import_no_torch():
+    """The launch scripts that only read results (merging seeds, tests over seeds) start without
+    torch, torchrl or matplotlib."""
+    code = ("import sys; import flock_torchrl.results, flock_torchrl.stats; "
+            "heavy = sorted({'torch', 'torchrl', 'tensordict', 'matplotlib'} & set(sys.modules)); "
+            "assert not heavy, heavy")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
 
 
 def test_evaluate_metrics_is_strict_json_with_none_for_nan():
