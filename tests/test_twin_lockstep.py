@@ -88,7 +88,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
                                                "predict_with_model": True},
                                          conditions=[[0.0, 0.0], [0.1, 0.0]])],
                        latencies_s=[0.0, 0.1], losses=[0.0, 0.5], layouts=2, n_agents=3,
-                       calibration_layouts=1, calibration_seed=2, fleet={"max_steps": 60},
+                       calibration_layouts=1, calibration_seed=2, max_steps=60,
                        workers=2)  # cells flown in two processes, reported in grid order
     report = run(cfg, tmp_path)
     saved = json.loads((tmp_path / "report.json").read_text())
@@ -121,6 +121,8 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
     ({"workers": 0}, "report.workers"),
     ({"fleet": {"wings": 2}}, "wings"),
+    ({"fleet": {"max_steps": 60}}, "fleet.max_steps=60: max_steps is set once"),
+    ({"variants": [{"name": "x", "twin": {"n_agents": 3}}]}, "twin.n_agents=3"),
     ({"variants": [{"name": "x", "conditions": [[0.1]]}]}, "conditions"),
     ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),
 ])

@@ -6,6 +6,7 @@ layouts: 4                           # flights per variant and link setting, see
 layout_seed: 700000
 n_agents: 6
 n_obstacles: 6
+max_steps: 150                       # task steps of every flight and digital-model episode
 # The flock flies the task at half speed (one task second = 2 s, v_max = 0.75 m/s): at
 # seconds_per_unit 1 the Crazyflie's response lag (about 4 task steps) leaves apf_spread 0.33 of
 # its FlockingEnv F1 with exact state and no network (docs/digital_twin.md).

@@ -27,6 +27,7 @@ import torch
 from flock_torchrl.twin.config import build, merge, parse_overrides
 from flock_torchrl.twin.fleet import Fleet, FleetConfig
 from flock_torchrl.twin.links import LinkConfig, LinkQueue, LinksConfig
+from flock_torchrl.twin.scale import require
 from flock_torchrl.twin.server import TwinConfig, TwinServer
 
 CLOCK_EPSILON_S = 1e-9  # the twin's schedule is a float sum of steps; tick times are products
@@ -77,6 +78,11 @@ class LockstepFlight:
         shared = {"n_agents": self.n_agents, "n_obstacles": self.n_obstacles,
                   "max_steps": self.max_steps, "layout_seed": self.layout_seed,
                   "scale": self.scale}
+        for side, extra in (("fleet", self.fleet), ("twin", self.twin)):
+            for key in extra:
+                require(key not in shared, f"{side}.{key}={extra[key]!r}: {key} is set once for "
+                        f"the fleet and the twin, by the flight's own {key} (a report's "
+                        f"report.{key})")
         fleet = build(FleetConfig, merge({"base_port": 0, **self.fleet}, shared), "fleet.")
         twin = build(TwinConfig, merge({"base_port": 0, "policy": self.policy, **self.twin},
                                        shared), "twin.")

@@ -65,6 +65,7 @@ class ReportConfig:
     layout_seed: int = 700000  # layouts layout_seed .. layout_seed + layouts - 1
     n_agents: int = 6
     n_obstacles: int = 6
+    max_steps: int = 150  # task steps of every flight and digital-model episode
     velocity_lag: float | None = None  # the digital model's lag; null: the calibration's
     calibration_policy: str = "apf_spread"
     calibration_layouts: int = 4  # flights of the calibration, seeds calibration_seed, + 1, ...
@@ -97,9 +98,13 @@ class ReportConfig:
         require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
                 f"report.velocity_lag={self.velocity_lag!r} must be in (0, 1] or null")
         for v in self.variants:  # every flight's fleet, twin and scale settings, before any
-            LockstepFlight(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
-                           policy=v.policy, scale=self.scale, fleet=self.fleet,
-                           twin={k: _resolve(x, 0.5) for k, x in v.twin.items()}).configs()
+            self.flight(policy=v.policy,
+                        twin={k: _resolve(x, 0.5) for k, x in v.twin.items()}).configs()
+
+    def flight(self, **keys: Any) -> LockstepFlight:
+        """A flight of this report (its N, M, length, scale and fleet settings) with `keys`."""
+        return LockstepFlight(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
+                              max_steps=self.max_steps, scale=self.scale, fleet=self.fleet, **keys)
 
 
 def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
@@ -110,9 +115,7 @@ def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
             f"report.calibration_seed={cfg.calibration_seed!r}: the calibration layouts must "
             f"not be among the compared ones")
     for seed in seeds:
-        twin = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
-                                  layout_seed=seed, policy=cfg.calibration_policy,
-                                  scale=cfg.scale, fleet=cfg.fleet))["twin_server"]
+        twin = fly(cfg.flight(layout_seed=seed, policy=cfg.calibration_policy))["twin_server"]
         for uav in twin.uavs:
             samples[(seed, uav.index)] = uav.samples_log
             logs[(seed, uav.index)] = uav.commands_log
@@ -126,8 +129,7 @@ def _resolve(value: Any, lag: float) -> Any:
 
 def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
     """A link setting's round trip (both directions) in task steps, rounded."""
-    twin = LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
-                          scale=cfg.scale).configs()[1]
+    twin = cfg.flight().configs()[1]
     return round(2 * latency_s / twin.scale.to_seconds(twin.task().dt))
 
 
@@ -135,9 +137,8 @@ def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
                   delay_steps: int = 0) -> dict[str, Any]:
     """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` and
     `delay_steps` of command delay on the layouts."""
-    flight = LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles)
-    task = flight.configs()[1].task().replace(velocity_lag=model_lag,
-                                              command_delay_steps=delay_steps)
+    task = cfg.flight().configs()[1].task().replace(velocity_lag=model_lag,
+                                                    command_delay_steps=delay_steps)
     layouts = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(cfg.layouts)])
     loaded = load_policy(variant.policy, task)
     env = with_neighbour_history(FlockingEnv(num_envs=cfg.layouts, task=task),
@@ -157,10 +158,8 @@ def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: floa
     continual = []
     for k in range(cfg.layouts):
         seed = cfg.layout_seed + k
-        result = fly(LockstepFlight(n_agents=cfg.n_agents, n_obstacles=cfg.n_obstacles,
-                                    layout_seed=seed, policy=variant.policy, uplink=link,
-                                    downlink=link, link_seed=seed, scale=cfg.scale,
-                                    fleet=cfg.fleet, twin=twin), learner)
+        result = fly(cfg.flight(layout_seed=seed, policy=variant.policy, uplink=link,
+                                downlink=link, link_seed=seed, twin=twin), learner)
         task = result["twin_server"].task
         if result["twin"]["continual"] is not None:
             continual.append(result["twin"]["continual"])
