@@ -76,7 +76,7 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
     import os
 
     script = Path(__file__).resolve().parents[1] / "launch" / "sweep_agents.sh"
-    env = {**os.environ, "SEEDS": "0", "ALGOS": "ddpg", "AGENTS": "3,4", "JOBS": "2",
+    env = {**os.environ, "SEEDS": "0", "ALGOS": "ddpg", "AGENTS": "3,4", "JOBS": "1",
            "EVAL": "episodes=3 n_obstacles=[2] scene_obstacles=2 save_trajectories=false",
            "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
     out = tmp_path / "agents"
