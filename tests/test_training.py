@@ -411,7 +411,8 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
     when its F1 is below experiment.onset_f1 and the best's is not); with a minimum F1 above that
     evaluation's, the best of all again."""
     every_128 = "experiment.eval_every_frames=128"
-    loose = Experiment(train_config(every_128, "experiment.select_best_max_f7=1e-9"),
+    algo = "algo=ddpg"  # the loop keeps actors the same way for every algorithm
+    loose = Experiment(train_config(algo, every_128, "experiment.select_best_max_f7=1e-9"),
                        tmp_path / "none_tight")
     loose.train()
     evaluations = logged_evaluations(tmp_path / "none_tight")
@@ -424,7 +425,7 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
     tightest = min(measured, key=lambda e: e[2])
     assert tightest[0] != best_of_all[0]  # so the limit has a choice to change
     limit = f"experiment.select_best_max_f7={tightest[2]!r}"
-    tight = Experiment(train_config(every_128, limit), tmp_path / "tightest")
+    tight = Experiment(train_config(algo, every_128, limit), tmp_path / "tightest")
     tight.train()
     assert logged_evaluations(tmp_path / "tightest") == evaluations
     within = [e for e in measured if e[2] <= tightest[2]]
@@ -449,7 +450,7 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
         f"experiment.select_best_min_f1=0.1 leaves such evaluations out")
     above_within = max(e[1] for e in within) + 0.01
     assert above_within <= 1  # so a minimum F1 can leave every tight evaluation out
-    learned = Experiment(train_config(every_128, limit,
+    learned = Experiment(train_config(algo, every_128, limit,
                                       f"experiment.select_best_min_f1={above_within!r}"),
                          tmp_path / "tight_and_learned")
     learned.train()
@@ -470,12 +471,12 @@ def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):
 
 def test_restarts_stop_at_max_restarts(tmp_path):
     """Attempt 1 reaches no onset either by its own 256th frame; max_restarts=1 keeps it."""
-    cfg = train_config("experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
-                       "experiment.eval_every_frames=128")
-    stats = Experiment(cfg, tmp_path).train()
+    restarts = ["algo=ddpg",  # the loop restarts every algorithm alike
+                "experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
+                "experiment.eval_every_frames=128"]
+    stats = Experiment(train_config(*restarts), tmp_path).train()
     assert stats["restarts"] == 1 and stats["attempt_start_frames"] == 256
-    cfg = train_config("experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
-                       "experiment.eval_every_frames=128", "experiment.max_restarts=3")
+    cfg = train_config(*restarts, "experiment.max_restarts=3")
     stats = Experiment(cfg, tmp_path / "three").train()
     assert stats["restarts"] == 3 and stats["attempt_start_frames"] == 768
 
