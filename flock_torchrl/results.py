@@ -29,20 +29,6 @@ METRIC_LABELS: dict[str, str] = {
     "F9_connectivity": "connectivity (fraction of steps)",
 }
 
-# F7: a tighter flock is better as long as it stays clear of the collision distance d1.
-HIGHER_IS_BETTER: dict[str, bool] = {
-    "F1_arrival_rate": True,
-    "F2_velocity_consistency": True,
-    "F3_collision_rate": False,
-    "F4_stray_rate": False,
-    "F5_travel_distance": False,
-    "F6_arrival_time": False,
-    "F7_neighbour_distance": False,
-    "F8_normalized_velocity": True,
-    "F9_connectivity": True,
-}
-
-
 SEED_LABEL = re.compile(r"^(?P<name>.+)_seed(?P<seed>\d+)$")
 
 
