@@ -685,12 +685,15 @@ def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
     assert trained.neighbour_history == ("tracks" if "trk" in name else "frames")
-    task = trained.config.env.task_config().replace(crash_on_collision=True)
+    # 10 steps: past the neighbour window's 4 (a full episode took 5x as long)
+    task = trained.config.env.task_config().replace(crash_on_collision=True, max_steps=10)
     layouts = layouts_td(task, 2, 2_000_000)
     env = with_neighbour_history(FlockingEnv(num_envs=2, task=task), trained.history_length,
                                  trained.neighbour_history)
     traj = fly_episodes(env, trained.module, layouts)
-    assert traj.batch_size == (2, 151)
+    assert traj.batch_size == (2, 11)
+    pos = traj["agents", "pos"]
+    assert torch.isfinite(pos).all() and (pos[:, -1] != pos[:, 0]).any(-1).all()  # all moved
 
 
 def test_crash_curriculum_switches_crashes_on_at_the_given_frame(tmp_path):
