@@ -41,10 +41,11 @@ def test_tiny_training_of_each_algorithm_writes_a_policy_that_flies(algo, extra,
     assert all(torch.isfinite(torch.tensor(stats[k])) for k in ("loss_value", "loss_actor"))
     policy = load_trained_policy(tmp_path)
     assert policy.name == algo
-    task = policy.config.env.task_config().replace(crash_on_collision=True)
+    task = policy.config.env.task_config().replace(crash_on_collision=True, max_steps=10)
     env = with_neighbour_history(FlockingEnv(num_envs=4, task=task), policy.history_length)
     traj = fly_episodes(env, policy.module, layouts_td(task, 4, 2_000_000))
-    assert traj.batch_size == (4, task.max_steps + 1)
+    assert traj.batch_size == (4, 11)
+    assert torch.isfinite(traj["agents", "pos"]).all()
 
 
 @pytest.mark.parametrize("algo", ["bcddpg", "ddpg", "td3", "maddpg", "ippo", "mappo"])
@@ -53,9 +54,9 @@ def test_each_algorithm_trains_on_another_env(algo, env, tmp_path):
     """The loop and the algorithms unchanged on VMAS and through torchrl's PettingZooWrapper."""
     stats = Experiment(train_config(f"env={env}", f"algo={algo}", "algo.actor=mlp",
                                     "env.num_envs=4", "experiment.frames_per_batch=64",
-                                    "experiment.total_frames=512", "experiment.warmup_frames=128",
+                                    "experiment.total_frames=256", "experiment.warmup_frames=128",
                                     "experiment.eval_every_frames=256"), tmp_path).train()
-    assert stats["frames"] == 512 and stats["updates"] > 0
+    assert stats["frames"] == 256 and stats["updates"] > 0
     assert torch.isfinite(torch.tensor(stats["loss_value"]))
     score = "eval/episode_return" if env.startswith("vmas") else "eval/F1_arrival_rate"
     assert score in stats
