@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDictBase
 
 from flock_torchrl import dynamics as dyn
+from flock_torchrl.results import json_ready
 from flock_torchrl.stats import interval
 from flock_torchrl.task import TaskConfig
 
@@ -201,11 +202,3 @@ def evaluate_metrics(traj: TensorDictBase, task: TaskConfig) -> dict[str, Any]:
     """`aggregate(per_episode_metrics(traj, task))`, JSON-ready: every NaN becomes None."""
     return json_ready(aggregate(per_episode_metrics(traj, task)))
 
-
-def json_ready(summary: Any) -> Any:
-    """A copy of a nested dict of numbers with NaN replaced by None (strict JSON has no NaN)."""
-    if isinstance(summary, dict):
-        return {key: json_ready(value) for key, value in summary.items()}
-    if isinstance(summary, float) and math.isnan(summary):
-        return None
-    return summary

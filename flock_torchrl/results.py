@@ -8,6 +8,7 @@ import math
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 from flock_torchrl.stats import one_sample_t_test, summarize_values, welch_test
 
@@ -142,15 +143,16 @@ def write_json_atomic(path: Path, payload: dict) -> None:
     """Write JSON (NaN as null) through a temporary file, so a crash never leaves half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_nan_to_none(payload), indent=2, allow_nan=False))
+    tmp.write_text(json.dumps(json_ready(payload), indent=2, allow_nan=False))
     os.replace(tmp, path)
 
 
-def _nan_to_none(value):
+def json_ready(value: Any) -> Any:
+    """A copy of nested dicts and lists of numbers with NaN as None (strict JSON has no NaN)."""
     if isinstance(value, dict):
-        return {k: _nan_to_none(v) for k, v in value.items()}
+        return {k: json_ready(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_nan_to_none(v) for v in value]
+        return [json_ready(v) for v in value]
     if isinstance(value, float) and value != value:
         return None
     return value

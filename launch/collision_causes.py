@@ -10,17 +10,17 @@ equals F3 of flock-eval's report. Causes: `metrics.collision_causes`. One torch 
 from __future__ import annotations
 
 import argparse
-import json
+from pathlib import Path
 
 import torch
 
 from flock_torchrl.evaluate import EvalConfig, evaluation_env, layout_seed, load_policy
 from flock_torchrl.metrics import (
     collision_causes,
-    json_ready,
     per_episode_metrics,
     summarize,
 )
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
 
@@ -52,8 +52,7 @@ def main() -> None:
             print(f"{spec} M={m}: F3 {rows[str(m)]['F3_collision_rate']['mean']:.3f} = UAV "
                   f"{rows[str(m)]['F3_with_uav']['mean']:.3f} + obstacle "
                   f"{rows[str(m)]['F3_with_obstacle']['mean']:.3f}", flush=True)
-    with open(args.out, "w") as f:
-        json.dump(json_ready(out), f, indent=2)
+    write_json_atomic(Path(args.out), out)
 
 
 if __name__ == "__main__":

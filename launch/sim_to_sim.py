@@ -10,14 +10,15 @@ forms). Layouts: the evaluation protocol's seed for that M (`evaluate.layout_see
 from __future__ import annotations
 
 import argparse
-import json
+from pathlib import Path
 
 import torch
 
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.vmas_scenario import fly_in_vmas
 from flock_torchrl.evaluate import EvalConfig, layout_seed, load_policy
-from flock_torchrl.metrics import evaluate_metrics, json_ready
+from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
 
@@ -44,14 +45,13 @@ def main() -> None:
         native = evaluate_metrics(fly_episodes(native_env, policy, layouts), task)
         in_vmas = evaluate_metrics(fly_in_vmas(policy, task, layouts, history,
                                                neighbour_history=loaded.neighbour_history), task)
-        out["policies"][name] = {"flockingenv": json_ready(native), "vmas": json_ready(in_vmas)}
+        out["policies"][name] = {"flockingenv": native, "vmas": in_vmas}
         print(f"{name}: F1 FlockingEnv {native['F1_arrival_rate']['mean']:.3f}, VMAS "
               f"{in_vmas['F1_arrival_rate']['mean']:.3f}; F3 {native['F3_collision_rate']['mean']:.3f}"
               f" / {in_vmas['F3_collision_rate']['mean']:.3f}; F7 "
               f"{native['F7_neighbour_distance']['mean']:.3f} / "
               f"{in_vmas['F7_neighbour_distance']['mean']:.3f}", flush=True)
-    with open(args.out, "w") as f:
-        json.dump(out, f, indent=2)
+    write_json_atomic(Path(args.out), out)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from flock_torchrl.dynamics import ARRIVED, COLLIDED, FLYING
 from flock_torchrl.envs import FlockingEnv
 from flock_torchrl.metrics import (aggregate, collision_causes, evaluate_metrics,
                                    per_episode_metrics, summarize)
-from flock_torchrl.results import METRIC_NAMES
+from flock_torchrl.results import METRIC_NAMES, write_json_atomic
 from flock_torchrl.stats import (fisher_exact_test, inverse_normal_combination, one_sample_t_test,
                                  rank_sum_test, student_t_quantile, summarize_values, welch_test)
 from flock_torchrl.task import TaskConfig
@@ -185,6 +185,16 @@ def test_interval_is_student_t_over_episodes(summary_of):
     assert summary["ci95"] == pytest.approx(half_width, rel=1e-5)
     assert summary["low"] == pytest.approx(2.5 - half_width, rel=1e-5)
     assert summary["high"] == pytest.approx(2.5 + half_width, rel=1e-5)
+
+
+def test_results_json_is_strict_and_a_failed_write_keeps_the_file(tmp_path):
+    path = tmp_path / "out.json"
+    write_json_atomic(path, {"a": [1.0, math.nan, {"b": math.nan}], "c": (math.nan,)})
+    assert json.loads(path.read_text()) == {"a": [1.0, None, {"b": None}], "c": [None]}
+    with pytest.raises(TypeError):
+        write_json_atomic(path, {"a": object()})
+    assert json.loads(path.read_text())["a"][0] == 1.0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
 
 
 def test_results_and_statistics_import_no_torch():
