@@ -91,7 +91,8 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
                        calibration_layouts=1, calibration_seed=2, max_steps=60,
                        workers=2)  # cells flown in two processes, reported in grid order
     report = run(cfg, tmp_path)
-    saved = json.loads((tmp_path / "report.json").read_text())
+    saved = json.loads((tmp_path / "report.json").read_text(),
+                       parse_constant=lambda token: pytest.fail(f"report.json holds {token}"))
     assert saved["velocity_lag"] == report["velocity_lag"] == report["calibration"]["alpha"]
     assert report["calibration"]["one_step"]["ratio"] < 0.5
     plain, twin = report["variants"]["apf"], report["variants"]["apf_twin"]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import numpy as np
 import torch
@@ -26,6 +25,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.envs import FlockingEnv
 from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.results import json_ready
 from flock_torchrl.rollout import STATE_KEYS, fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.scale import TwinScale
@@ -135,8 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     result = compare(args.policy, args.layouts, args.seed,
                      TwinScale(seconds_per_unit=args.seconds_per_unit),
                      VehicleConfig(model=args.model))
-    text = json.dumps(result, indent=1, default=lambda x: None if x is None or (
-        isinstance(x, float) and math.isnan(x)) else str(x))
+    text = json.dumps(json_ready(result), indent=1, default=str)  # NaN as null
     if args.out:
         with open(args.out, "w") as f:
             f.write(text)
