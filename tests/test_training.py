@@ -685,7 +685,7 @@ def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
     assert trained.neighbour_history == ("tracks" if "trk" in name else "frames")
-    # 10 steps: past the neighbour window's 4 (a full episode took 5x as long)
+    # 10 steps: past the neighbour window's 4 (flying a full episode took 7-10x as long)
     task = trained.config.env.task_config().replace(crash_on_collision=True, max_steps=10)
     layouts = layouts_td(task, 2, 2_000_000)
     env = with_neighbour_history(FlockingEnv(num_envs=2, task=task), trained.history_length,
