@@ -7,6 +7,7 @@ import json
 import math
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -139,20 +140,25 @@ def _mean_or_nan(entry: dict | None) -> float:
     return math.nan if value is None else float(value)
 
 
-def write_json_atomic(path: Path, payload: dict) -> None:
-    """Write JSON (NaN as null) through a temporary file, so a crash never leaves half a file."""
+def write_json_atomic(path: Path | str, payload: dict, indent: int = 2,
+                      default: Callable[[Any], Any] | None = None) -> None:
+    """Write strict JSON (NaN and infinities as null) through a temporary file, so a crash never
+    leaves half a file. `default` converts what json cannot (e.g. `str`); None: raise TypeError."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(json_ready(payload), indent=indent, allow_nan=False, default=default)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(json_ready(payload), indent=2, allow_nan=False))
+    tmp.write_text(text)
     os.replace(tmp, path)
 
 
 def json_ready(value: Any) -> Any:
-    """A copy of nested dicts and lists of numbers with NaN as None (strict JSON has no NaN)."""
+    """A copy of nested dicts and lists with every non-finite float (NaN, +-inf) as None: strict
+    JSON has no such number."""
     if isinstance(value, dict):
         return {k: json_ready(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [json_ready(v) for v in value]
-    if isinstance(value, float) and value != value:
+    if isinstance(value, float) and not math.isfinite(value):
         return None
     return value

@@ -189,7 +189,7 @@ def test_interval_is_student_t_over_episodes(summary_of):
 
 def test_results_json_is_strict_and_a_failed_write_keeps_the_file(tmp_path):
     path = tmp_path / "out.json"
-    write_json_atomic(path, {"a": [1.0, math.nan, {"b": math.nan}], "c": (math.nan,)})
+    write_json_atomic(path, {"a": [1.0, math.nan, {"b": -math.inf}], "c": (math.inf,)})
     assert json.loads(path.read_text()) == {"a": [1.0, None, {"b": None}], "c": [None]}
     with pytest.raises(TypeError):
         write_json_atomic(path, {"a": object()})

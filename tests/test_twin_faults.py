@@ -163,3 +163,15 @@ def test_damaged_datagrams_are_logged_and_ignored_on_both_ends(faulty_flight):
                + _events(out / "twin" / "events.jsonl", "malformed_packet"))
     assert any("truncated" in e["reason"] for e in damaged)
     assert any("bad data" in e["reason"] for e in damaged)
+
+
+def test_every_json_file_of_a_flight_is_strict_json(faulty_flight, restarted_flight):
+    # the restarted flight keeps fleet.silent_after_s at its default, infinity: written as null
+    for out, _ in (faulty_flight, restarted_flight):
+        files = sorted(out.rglob("*.json"))
+        assert {"flight.json", "summary.json", "metrics.json"} <= {p.name for p in files}
+        for path in files:
+            json.loads(path.read_text(),
+                       parse_constant=lambda token, path=path: pytest.fail(f"{path} holds {token}"))
+    flight = json.loads((restarted_flight[0] / "flight.json").read_text())
+    assert flight["fleet"]["config"]["silent_after_s"] is None

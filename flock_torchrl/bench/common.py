@@ -4,7 +4,6 @@ repeats, table printing."""
 from __future__ import annotations
 
 import gc
-import json
 import os
 import platform
 import statistics
@@ -13,6 +12,8 @@ import time
 from typing import Callable
 
 import torch
+
+from flock_torchrl.results import write_json_atomic
 
 
 def cpu_model() -> str:
@@ -132,6 +133,5 @@ def print_table(cols: list[str], lines: list[list[str]], out=None, left: int = 0
 
 def write_json(path: str | None, result: dict) -> None:
     if path:
-        with open(path, "w") as f:
-            json.dump(result, f, indent=2, default=str)
+        write_json_atomic(path, result, default=str)
         print(f"wrote {path}")

@@ -39,6 +39,7 @@ from flock_torchrl.dynamics import observation_sizes
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY
 from flock_torchrl.models.bcddpg import WindowLSTM
 from flock_torchrl.models.egocentric import EgocentricObservation
+from flock_torchrl.results import write_json_atomic
 
 TORCHSCRIPT_FILE, ONNX_FILE, MANIFEST_FILE = "actor.ts", "actor.onnx", "export.json"
 ACTION = "action"
@@ -294,7 +295,7 @@ def export_policy(source: str | Path, out_dir: str | Path, onnx: bool | None = N
                 "sizes": sizes, "files": files, "task": _task_fields(policy),
                 "parity": {"rows": rows, "layout_seed": seed, "atol": atol,
                            "max_abs_diff": diffs}}
-    (out / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
+    write_json_atomic(out / MANIFEST_FILE, manifest, indent=1)
     bad = {k: v for k, v in diffs.items() if not v <= atol}
     if bad:
         raise RuntimeError(f"exported actor differs from the original by {bad} > atol={atol}")

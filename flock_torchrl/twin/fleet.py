@@ -53,6 +53,7 @@ from tensordict import TensorDict
 
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import STATE_KEYS, layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.config import config_from_cli, run_until_stopped
@@ -552,14 +553,14 @@ class Fleet:
             out = Path(self.cfg.out_dir)
             out.mkdir(parents=True, exist_ok=True)
             traj.memmap(out / "trajectory")
-            (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=1))
+            write_json_atomic(out / "metrics.json", summary["metrics"], indent=1)
             if self.pilots:  # every onboard decision: what the UAV observed and did
                 records = sorted((r for p in self.pilots for r in p.records),
                                  key=lambda r: (r["clock"], r["uav"]))
                 with open(out / "onboard.jsonl", "w") as f:
                     f.writelines(json.dumps(record) + "\n" for record in records)
-            (out / "summary.json").write_text(json.dumps(
-                {**summary, "config": asdict(self.cfg)}, indent=1, default=str))
+            write_json_atomic(out / "summary.json", {**summary, "config": asdict(self.cfg)},
+                              indent=1, default=str)
         self.events.log("finished", **{k: v for k, v in summary.items() if k != "metrics"})
         self.close()
         return summary

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.twin.config import build, merge, parse_overrides
 from flock_torchrl.twin.links import LinkConfig, LinkRelays, LinksConfig
 from flock_torchrl.twin.scale import TwinConfigError, require
@@ -117,7 +118,7 @@ def run_flight(cfg: FlightConfig, out: str | Path) -> dict[str, Any]:
               "links": links, "twin_restarted_at_s": restarted,
               "fleet_rc": fleet.returncode, "twin_rc": twin.returncode,
               "config": asdict(cfg)}
-    (out / "flight.json").write_text(json.dumps(result, indent=1, default=str))
+    write_json_atomic(out / "flight.json", result, indent=1, default=str)
     return result
 
 

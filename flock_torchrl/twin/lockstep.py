@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.twin.config import build, merge, parse_overrides
 from flock_torchrl.twin.fleet import Fleet, FleetConfig
 from flock_torchrl.twin.links import LinkConfig, LinkQueue, LinksConfig
@@ -142,20 +142,12 @@ def main(argv: list[str] | None = None) -> None:
     result = fly(flight)
     for key in ("twin_server", "trajectory", "fleet_pilots"):
         result.pop(key)
-    text = json.dumps({"flight": asdict(flight), **result}, indent=1, default=_jsonable)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "flight.json").write_text(text)
+        write_json_atomic(Path(args.out) / "flight.json", {"flight": asdict(flight), **result},
+                          indent=1, default=str)
     metrics = result["fleet"]["metrics"]
     print(json.dumps({k: metrics[k]["mean"] for k in ("F1_arrival_rate", "F3_collision_rate",
                                                        "F7_neighbour_distance")}))
-
-
-def _jsonable(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return str(x)
 
 
 if __name__ == "__main__":

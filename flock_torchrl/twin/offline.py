@@ -25,7 +25,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from flock_torchrl import dynamics as dyn
 from flock_torchrl.envs import FlockingEnv
 from flock_torchrl.metrics import evaluate_metrics
-from flock_torchrl.results import json_ready
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import STATE_KEYS, fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.scale import TwinScale
@@ -135,10 +135,8 @@ def main(argv: list[str] | None = None) -> None:
     result = compare(args.policy, args.layouts, args.seed,
                      TwinScale(seconds_per_unit=args.seconds_per_unit),
                      VehicleConfig(model=args.model))
-    text = json.dumps(json_ready(result), indent=1, default=str)  # NaN as null
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
+        write_json_atomic(args.out, result, indent=1, default=str)
     print(json.dumps({k: {m: v[m]["mean"] for m in ("F1_arrival_rate", "F3_collision_rate",
                                                       "F6_arrival_time", "F7_neighbour_distance")}
                       for k, v in result.items() if k in ("flocking_env", "rotorpy_exact_state")}))

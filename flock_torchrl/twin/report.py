@@ -32,7 +32,7 @@ import torch
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.evaluate import load_policy
 from flock_torchrl.metrics import evaluate_metrics
-from flock_torchrl.results import json_ready
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.twin.calibration import calibrate
 from flock_torchrl.twin.config import load_config
@@ -256,9 +256,7 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
 
 
 def _write(out: Path, report: dict[str, Any]) -> None:
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(json_ready(report), indent=1, default=str))  # NaN as null
-    tmp.replace(out / "report.json")
+    write_json_atomic(out / "report.json", report, indent=1, default=str)
 
 
 def _mean(metrics: dict[str, Any], name: str) -> float | None:

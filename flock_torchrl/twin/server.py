@@ -44,6 +44,7 @@ from flock_torchrl import dynamics as dyn
 from flock_torchrl.envs.flocking import FlockingEnv
 from flock_torchrl.envs.history import NeighbourWindow
 from flock_torchrl.policies import POLICY_NAMES
+from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.calibration import CommandLog, Sample, calibrate, predict
@@ -655,10 +656,8 @@ class TwinServer:
     def _write_summary(self) -> dict[str, Any]:
         summary = self.summary()
         if self.out is not None:
-            tmp = self.out / "summary.json.tmp"
-            tmp.write_text(json.dumps({**summary, "config": asdict(self.cfg)}, indent=1,
-                                      default=str))
-            tmp.replace(self.out / "summary.json")
+            write_json_atomic(self.out / "summary.json", {**summary, "config": asdict(self.cfg)},
+                              indent=1, default=str)
         return summary
 
     def finish(self) -> dict[str, Any]:
