@@ -144,24 +144,32 @@ def restore(experiment: "Experiment", path: str | Path) -> Path:
     return checkpoint_path
 
 
-def load_algorithm_state(algorithm, path: str | Path) -> Path:
-    """Load the algorithm state (networks, target networks, optimizers) of the checkpoint at
-    `path` (or the newest of a run folder) into `algorithm`, and nothing else."""
+def read_algorithm_state(path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The algorithm state (networks, target networks, optimizers, noise) of the checkpoint at
+    `path` (or the newest of a run folder), and that checkpoint's path."""
     checkpoint_path = find_checkpoint(path)
     saved = {}
     ck = Checkpoint(run=_StateHolder(dict, saved.update))
     ck.register_adapter(_StateHolder, StateDictCheckpointAdapter(payload_format="torch"))
     ck.load(checkpoint_path, components=["run"], strict="ignore", tensor_load_kwargs=LOAD_KWARGS)
-    algorithm.load_state_dict(saved["algorithm"])
+    return checkpoint_path, saved["algorithm"]
+
+
+def load_algorithm_state(algorithm, path: str | Path) -> Path:
+    """Load the whole algorithm state of the checkpoint at `path` into `algorithm`."""
+    checkpoint_path, state = read_algorithm_state(path)
+    algorithm.load_state_dict(state)
     return checkpoint_path
 
 
 def init_networks(experiment: "Experiment", path: str | Path) -> Path:
-    """Start `experiment` from the algorithm state of the checkpoint at `path`; its buffer,
-    envs, counters and schedules stay new. Fine-tuning, e.g. on the digital twin's calibrated
-    model."""
+    """Start `experiment` from the networks, target networks and optimizer moments of the
+    checkpoint at `path`; its buffer, envs, counters, learning rates and noise schedule stay
+    this run's. Fine-tuning, e.g. on the digital twin's calibrated model."""
     try:
-        return load_algorithm_state(experiment.algorithm, path)
+        checkpoint_path, state = read_algorithm_state(path)
+        experiment.algorithm.init_from_state(state)
+        return checkpoint_path
     except (KeyError, RuntimeError, ValueError) as error:
         raise ValueError(f"init_from={str(path)!r}: its algorithm state does not fit "
                          f"{experiment.cfg.algo_name} with this config ({error})") from error

@@ -13,7 +13,8 @@ from hydra import compose, initialize_config_dir
 
 from flock_torchrl import CONF_DIR
 from flock_torchrl.algorithms.ddpg import outside_spared
-from flock_torchrl.checkpoint import find_checkpoint, load_trained_policy, restore
+from flock_torchrl.checkpoint import (find_checkpoint, load_trained_policy, read_algorithm_state,
+                                      restore)
 from flock_torchrl.config import TrainConfigError, train_config_from_hydra
 from flock_torchrl.evaluate import EvalConfig, EvalConfigError, evaluate
 from flock_torchrl.experiment import Experiment, TrainingDivergedError
@@ -577,9 +578,15 @@ def test_init_from_starts_a_new_run_from_trained_networks(tmp_path):
     trained = Experiment(train_config(), tmp_path / "probe")
     restore(trained, tmp_path / "base")
     fine = train_config(f"init_from={tmp_path / 'base'}", "+env.task.velocity_lag=0.2",
-                        "experiment.total_frames=256")
+                        "experiment.total_frames=256", "experiment.actor_lr=0.0002",
+                        "experiment.critic_lr=0.0003", "algo.noise_sigma_init=0.31")
     stats = run(fine, tmp_path / "fine")
     assert stats["frames"] == 256  # counters start at zero
+    # this run's learning rates and noise schedule, not those saved with the networks
+    _, state = read_algorithm_state(tmp_path / "fine")
+    assert [g["lr"] for g in state["actor_optimizer"]["param_groups"]] == [0.0002]
+    assert [g["lr"] for g in state["critic_optimizer"]["param_groups"]] == [0.0003]
+    assert state["noise"]["sigma_init"].item() == pytest.approx(0.31)
     tuned = Experiment(train_config(), tmp_path / "probe2")
     restore(tuned, tmp_path / "fine")
     before, after = parameters(trained), parameters(tuned)

@@ -98,6 +98,26 @@ class Algorithm(abc.ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned."""
 
+    def init_from_state(self, state: dict[str, Any]) -> None:
+        """Start from another run's `state_dict` (`init_from`): its networks, target networks
+        and optimizer moments, with this run's optimizer settings (learning rates, ...)."""
+        own = self.state_dict()
+        self.load_state_dict({key: with_own_settings(value, own[key])
+                              if is_optimizer_state(value) else value
+                              for key, value in state.items()})
+
+
+def is_optimizer_state(value: Any) -> bool:
+    return isinstance(value, dict) and set(value) == {"state", "param_groups"}
+
+
+def with_own_settings(saved: dict[str, Any], own: dict[str, Any]) -> dict[str, Any]:
+    """An optimizer state dict with `saved`'s moments and `own`'s param groups (lr, betas, ...)."""
+    if len(saved["param_groups"]) != len(own["param_groups"]):
+        raise ValueError(f"{len(saved['param_groups'])} parameter groups saved, "
+                         f"{len(own['param_groups'])} here")
+    return {"state": saved["state"], "param_groups": own["param_groups"]}
+
 
 def build_config(config_class: type, values: dict[str, Any]):
     """The typed config of an algorithm from its YAML values; unknown keys are named."""

@@ -259,6 +259,10 @@ class DDPG(Algorithm):
             state["average_actor"] = self._average_actor.state_dict()
         return state
 
+    def init_from_state(self, state: dict[str, Any]) -> None:
+        """... and this run's exploration noise schedule."""
+        super().init_from_state({**state, "noise": self.noise.state_dict()})
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
         self.noise.load_state_dict(state["noise"])
