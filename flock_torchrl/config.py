@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,6 +14,7 @@ from hydra.utils import get_class
 from omegaconf import DictConfig, OmegaConf
 
 from flock_torchrl.algorithms.common import Algorithm, AlgorithmConfigError, build_config
+from flock_torchrl.fields import check_fields, instance_values
 from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
@@ -27,6 +29,9 @@ def attempt_seed(seed: int, restarts: int) -> int:
 
 class TrainConfigError(ValueError):
     """A training setting has a value the run cannot start with."""
+
+
+ENV_TASK_KEYS = ("n_agents", "n_obstacles", "crash_on_collision")  # set by env.<key>, not env.task
 
 
 @dataclass
@@ -51,6 +56,10 @@ class EnvConfig:
 
     def task_config(self) -> TaskConfig:
         """The task the policy is trained for: `task` with N, M and the crash setting."""
+        clash = sorted(set(self.task) & set(ENV_TASK_KEYS))
+        if clash:
+            raise TrainConfigError(f"env.task.{clash[0]}={self.task[clash[0]]!r}: set "
+                                   f"env.{clash[0]} instead (it overrides env.task)")
         try:
             return TaskConfig().replace(**{**self.task, "n_agents": self.n_agents,
                                            "n_obstacles": self.n_obstacles,
@@ -160,6 +169,7 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         exp, env = self.experiment, self.env
+        check_fields(TrainConfig, instance_values(self), TrainConfigError)
         if not (isinstance(env.collision_margin, (int, float))
                 and 0 <= env.collision_margin < math.inf):
             raise TrainConfigError(f"env.collision_margin={env.collision_margin!r} must be a "
@@ -216,8 +226,11 @@ class TrainConfig:
         if self.init_from is not None and self.resume is not None:
             raise TrainConfigError(f"init_from={self.init_from!r} starts a new run and resume="
                                    f"{self.resume!r} continues one: give one of them")
-        if self.init_from is not None and not Path(self.init_from).expanduser().exists():
-            raise TrainConfigError(f"init_from={self.init_from!r} does not exist")
+        if self.init_from is not None:
+            self._validate_init_from()
+        if exp.max_grad_norm is not None and not exp.max_grad_norm > 0:
+            raise TrainConfigError(f"experiment.max_grad_norm={exp.max_grad_norm!r} must be > 0 "
+                                   f"or null")
         if exp.stop_after_frames is not None and exp.stop_after_frames < 1:
             raise TrainConfigError(f"experiment.stop_after_frames={exp.stop_after_frames!r} "
                                    f"must be >= 1 or null")
@@ -257,9 +270,53 @@ class TrainConfig:
         if set(self.logger.backends) - known_loggers:
             raise TrainConfigError(f"logger.backends={self.logger.backends!r}: known are "
                                    f"{sorted(known_loggers)}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
+        for backend, module in LOGGER_MODULES.items():
+            if backend in self.logger.backends and importlib.util.find_spec(module) is None:
+                raise TrainConfigError(f"logger.backends={self.logger.backends!r}: {backend} "
+                                       f"needs the package {module!r}, which is not installed")
+        try:
+            device = torch.device(self.device)
+        except RuntimeError as error:
+            raise TrainConfigError(f"device={self.device!r} is not a torch device") from error
+        if device.type == "cuda" and not torch.cuda.is_available():
             raise TrainConfigError(f"device={self.device!r} but no CUDA device is available")
+        if exp.final_eval and env.kind != "vmas":
+            self._validate_final_eval()
         return self
+
+    def _validate_init_from(self) -> None:
+        from flock_torchrl.checkpoint import find_checkpoint, read_saved_config
+
+        try:
+            saved = read_saved_config(find_checkpoint(self.init_from))
+        except FileNotFoundError as error:
+            raise TrainConfigError(f"init_from={self.init_from!r}: {error}") from error
+        theirs, ours = saved["algo"], self.algo
+        pairs = [(f"algo.{key}", theirs.get(key), ours.get(key)) for key in ("_target_", "actor")]
+        network, own_network = theirs.get("network") or {}, ours.get("network") or {}
+        pairs += [(f"algo.network.{key}", network[key], own_network[key])
+                  for key in sorted(set(network) & set(own_network))]
+        for key, saved_value, value in pairs:
+            if saved_value != value:
+                raise TrainConfigError(f"init_from={self.init_from!r} was trained with "
+                                       f"{key}={saved_value!r}, this run has {value!r}: the "
+                                       f"networks must match")
+
+    def _validate_final_eval(self) -> None:
+        """The evaluation the run ends with, checked now rather than after training."""
+        from flock_torchrl.evaluate import EvalConfigError, final_eval_config
+
+        extra = self.ddpg_checkpoint
+        if extra is not None:
+            label, sep, inner = extra.partition("=")
+            path = Path(inner if sep and not Path(extra).expanduser().exists() else extra)
+            if not path.expanduser().exists():
+                raise TrainConfigError(f"ddpg_checkpoint={extra!r}: {path} does not exist")
+        try:
+            final_eval_config(self, "policy.pt").validate()
+        except EvalConfigError as error:
+            raise TrainConfigError(f"the final evaluation (experiment.final_eval_*, "
+                                   f"env.n_agents, env.task): {error}") from error
 
     def _validate_restarts(self) -> None:
         exp = self.experiment
@@ -330,6 +387,19 @@ class TrainConfig:
 RESUME_OVERRIDABLE = ("experiment.stop_after_frames", "experiment.max_wall_minutes",
                       "experiment.stop_without_arrival_frames",
                       "experiment.final_eval", "experiment.select_best", "threads")
+LOGGER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def check_resume_overrides(resume: str, overrides: list[str]) -> None:
+    """Name the command-line overrides a resume would ignore: it continues the run's saved config
+    and takes only `RESUME_OVERRIDABLE` (and Hydra's own settings) from its command line."""
+    ignored = [o for o in overrides
+               if (key := o.lstrip("+~").split("=", 1)[0]) not in (*RESUME_OVERRIDABLE, "resume")
+               and not key.startswith("hydra")]
+    if ignored:
+        raise TrainConfigError(f"resume={resume!r} continues the run as it was configured; "
+                               f"{ignored} would be ignored. A resume may change only "
+                               f"{list(RESUME_OVERRIDABLE)}")
 
 
 def train_config_from_hydra(cfg: DictConfig | dict) -> TrainConfig:

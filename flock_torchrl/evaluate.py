@@ -16,7 +16,9 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from flock_torchrl import CONF_DIR
+from flock_torchrl.config import TRAINING_SEED_LIMIT
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
+from flock_torchrl.fields import check_fields, instance_values
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import POLICY_NAMES, make_policy
 from flock_torchrl.report import plot_metrics_vs_obstacles, plot_scene_trajectories, write_report
@@ -50,6 +52,12 @@ class EvalConfig:
     save_trajectories: bool = True
 
     def validate(self) -> "EvalConfig":
+        check_fields(EvalConfig, instance_values(self), EvalConfigError)
+        if self.seed < TRAINING_SEED_LIMIT:
+            raise EvalConfigError(f"seed={self.seed!r} must be >= {TRAINING_SEED_LIMIT}: training "
+                                  f"seeds stay below it, so evaluation layouts are not theirs")
+        if self.scene_seed < 0:
+            raise EvalConfigError(f"scene_seed={self.scene_seed!r} must be >= 0")
         for name in ("episodes", "n_agents", "batch_size", "threads"):
             if getattr(self, name) < 1:
                 raise EvalConfigError(f"{name}={getattr(self, name)!r} must be >= 1")
@@ -61,12 +69,20 @@ class EvalConfig:
         if self.task.get("crash_on_collision", True) is not True:
             raise EvalConfigError("task.crash_on_collision=false: evaluation always crashes "
                                   "colliding UAVs (docs/evaluation.md)")
+        for key in ("n_agents", "n_obstacles"):
+            if key in self.task:
+                raise EvalConfigError(f"task.{key}={self.task[key]!r}: set {key} instead (it "
+                                      f"overrides task)")
         if self.task.get("n_obstacles_min") is not None:
             raise EvalConfigError(f"task.n_obstacles_min={self.task['n_obstacles_min']!r}: the "
                                   "protocol flies each M of n_obstacles on its own")
         for m in {*self.n_obstacles, self.scene_obstacles}:
             self.task_for(m)
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
+        try:
+            device = torch.device(self.device)
+        except RuntimeError as error:
+            raise EvalConfigError(f"device={self.device!r} is not a torch device") from error
+        if device.type == "cuda" and not torch.cuda.is_available():
             raise EvalConfigError(f"device={self.device!r} but no CUDA device is available")
         return self
 
@@ -206,16 +222,22 @@ def evaluate_trained(train_cfg, run_dir: Path) -> dict:
     exp = train_cfg.experiment
     policy = run_dir / BEST_POLICY if exp.select_best and (run_dir / BEST_POLICY).exists() \
         else run_dir / "policy.pt"
-    policies = [str(policy), *exp.final_eval_compare]
+    return evaluate(final_eval_config(train_cfg, str(policy)), run_dir / "eval")
+
+
+def final_eval_config(train_cfg, policy: str) -> EvalConfig:
+    """The protocol a training run ends with: `policy` against `final_eval_compare` (and
+    `ddpg_checkpoint`) on the training task at each M of `final_eval_obstacles`."""
+    exp = train_cfg.experiment
+    policies = [policy, *exp.final_eval_compare]
     if train_cfg.ddpg_checkpoint:
         policies.append(train_cfg.ddpg_checkpoint)
     # the protocol flies every M of final_eval_obstacles on its own: no mixed obstacle counts
     task = {k: v for k, v in train_cfg.env.task.items()
             if k not in ("crash_on_collision", "n_obstacles_min")}
-    cfg = EvalConfig(policies=policies, n_obstacles=list(exp.final_eval_obstacles),
-                     episodes=exp.final_eval_episodes, n_agents=train_cfg.env.n_agents,
-                     device=train_cfg.device, threads=train_cfg.threads, task=task)
-    return evaluate(cfg, run_dir / "eval")
+    return EvalConfig(policies=policies, n_obstacles=list(exp.final_eval_obstacles),
+                      episodes=exp.final_eval_episodes, n_agents=train_cfg.env.n_agents,
+                      device=train_cfg.device, threads=train_cfg.threads, task=task)
 
 
 def config_from_hydra(cfg: DictConfig) -> EvalConfig:

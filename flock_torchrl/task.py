@@ -10,6 +10,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from flock_torchrl.fields import check_fields, instance_values
+
 ACTION_MODES = ("heading", "force")
 
 
@@ -118,6 +120,8 @@ class TaskConfig:
 
     def validate(self) -> "TaskConfig":
         """Raise `TaskConfigError` naming the first bad value; return self."""
+        check_fields(TaskConfig, instance_values(self), TaskConfigError, "task parameter ",
+                     finite=True)
         _check(self.n_agents >= 1, "n_agents", self.n_agents, "must be >= 1")
         _check(self.n_obstacles >= 0, "n_obstacles", self.n_obstacles, "must be >= 0")
         _check(self.n_obstacles_min is None or (isinstance(self.n_obstacles_min, int)

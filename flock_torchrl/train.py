@@ -10,7 +10,8 @@ from omegaconf import DictConfig
 
 from flock_torchrl import CONF_DIR
 from flock_torchrl.checkpoint import find_checkpoint, init_networks, read_saved_config, restore
-from flock_torchrl.config import TrainConfig, resumed_config, train_config_from_hydra
+from flock_torchrl.config import (TrainConfig, check_resume_overrides, resumed_config,
+                                  train_config_from_hydra)
 from flock_torchrl.experiment import STOP_SIGNALS, Experiment
 
 
@@ -44,6 +45,8 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     train_cfg = train_config_from_hydra(cfg)
+    if train_cfg.resume:
+        check_resume_overrides(train_cfg.resume, list(HydraConfig.get().overrides.task))
     stats = run(train_cfg, Path(HydraConfig.get().runtime.output_dir))
     exit_if_signalled(stats)
 

@@ -30,6 +30,10 @@ def test_default_config_is_the_paper_protocol():
     ("policies=[no_such_policy]", "no_such_policy"), ("+task.v_min=2.0", "v_min"),
     ("+task.crash_on_collision=false", "crash_on_collision"), ("batch_size=0", "batch_size"),
     ("+unknown_key=1", "unknown_key"), ("episodes=many", "episodes"),
+    ("+task.n_agents=3", "task.n_agents=3: set n_agents instead"),
+    ("+task.dt=abc", "dt='abc' must be a finite number"),
+    ("seed=-5", "seed=-5 must be >= 1000000"), ("scene_seed=-1", "scene_seed=-1 must be >= 0"),
+    ("device=foo", "device='foo' is not a torch device"),
 ])
 def test_bad_settings_are_named_before_any_episode(override, named, tmp_path):
     with pytest.raises(EvalConfigError, match=named):

@@ -1,3 +1,4 @@
+import importlib.util
 import json
 import math
 import os
@@ -15,7 +16,7 @@ from flock_torchrl import CONF_DIR
 from flock_torchrl.algorithms.ddpg import outside_spared
 from flock_torchrl.checkpoint import (find_checkpoint, load_trained_policy, read_algorithm_state,
                                       restore)
-from flock_torchrl.config import TrainConfigError, train_config_from_hydra
+from flock_torchrl.config import LOGGER_MODULES, TrainConfigError, train_config_from_hydra
 from flock_torchrl.evaluate import EvalConfig, EvalConfigError, evaluate
 from flock_torchrl.experiment import Experiment, TrainingDivergedError
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
@@ -53,8 +54,14 @@ def parameters(experiment):
 def test_every_config_group_composes(group, options):
     for option in options:
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = train_config_from_hydra(compose("config", overrides=[f"{group}={option}"]))
-        assert cfg.experiment.total_frames > 0
+            composed = compose("config", overrides=[f"{group}={option}"])
+        missing = [b for b in composed.logger.backends
+                   if b in LOGGER_MODULES and importlib.util.find_spec(LOGGER_MODULES[b]) is None]
+        if missing:  # named before any work, not when the logger is built
+            with pytest.raises(TrainConfigError, match=f"{missing[0]} needs the package"):
+                train_config_from_hydra(composed)
+            continue
+        assert train_config_from_hydra(composed).experiment.total_frames > 0
 
 
 @pytest.mark.parametrize("algo", ["bcddpg", "ddpg"])
@@ -167,6 +174,23 @@ def test_paper_preset_uses_table_one():
      "collision_margin=0.03: task parameter d1=0.05 must be <= d2 = 0.04"),
     ("env=vmas_navigation algo.actor=mlp env.collision_margin=0.01",
      "collision_margin=0.01 widens the flocking task's collision distances"),
+    ("experiment.max_grad_norm=-1", "max_grad_norm=-1.0 must be > 0 or null"),
+    ("experiment.max_wall_minutes=nan", "max_wall_minutes=nan must be null or a number"),
+    ("+env.task.n_agents=3", "env.task.n_agents=3: set env.n_agents instead"),
+    ("+env.task.dt=abc", "dt='abc' must be a finite number"),
+    ("+env.task.dt=inf", "dt=inf must be a finite number"),
+    ("+env.task.max_steps=2.5", "max_steps=2.5 must be an integer"),
+    ("env.task.rewards.approach=nan", "rewards.approach=nan must be a finite number"),
+    ("algo.noise_sigma_init=abc", "algo.noise_sigma_init='abc' must be a number"),
+    ("algo.reward_scale=abc", "algo.reward_scale='abc' must be a number"),
+    ("algo.network.coupler_widths=[0]", "coupler_widths=.0.: every width must be >= 1"),
+    ("algo.network.sub_actor_widths=3", "sub_actor_widths=3 must be a list of integers"),
+    ("algo.network.final_layer_init=-5", "final_layer_init=-5 must be > 0 or null"),
+    ("device=foo", "device='foo' is not a torch device"),
+    ("experiment.final_eval=true experiment.final_eval_obstacles=[]",
+     "final evaluation .* n_obstacles=.. must be"),
+    ("experiment.final_eval=true experiment.final_eval_obstacles=[50]", "final evaluation .* M=50"),
+    ("experiment.final_eval=true ddpg_checkpoint=/no/such/run", "ddpg_checkpoint='/no/such/run'"),
 ])
 def test_bad_training_settings_are_named(override, named):
     with pytest.raises(TrainConfigError, match=named):
@@ -596,6 +620,12 @@ def test_init_from_starts_a_new_run_from_trained_networks(tmp_path):
     assert (after[name] - before[name]).norm() < (fresh[name] - before[name]).norm()
     with pytest.raises(TrainConfigError, match="give one of them"):
         train_config(f"init_from={tmp_path / 'base'}", f"resume={tmp_path / 'base'}")
+    with pytest.raises(TrainConfigError, match="neither a checkpoint nor a run folder"):
+        train_config(f"init_from={tmp_path / 'base' / 'logs'}")
+    with pytest.raises(TrainConfigError, match="trained with algo.actor='bcddpg', this run has 'mlp'"):
+        train_config(f"init_from={tmp_path / 'base'}", "algo=ddpg")
+    with pytest.raises(TrainConfigError, match="trained with algo.network.coupler_widths="):
+        train_config(f"init_from={tmp_path / 'base'}", "algo.network.coupler_widths=[32]")
 
 
 def test_resume_from_the_command_line_continues_the_run(tmp_path):
@@ -638,6 +668,13 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
     assert f"stopped by SIGTERM at {frames} frames" in stderr
     assert f"flock-train resume={run_dir}" in stderr
     assert not (run_dir / "eval").exists()  # an interrupted run is not evaluated
+    # a resume continues the saved config: a setting it would ignore is an error, before any work
+    refused = subprocess.run([sys.executable, "-m", "flock_torchrl.train", f"resume={run_dir}",
+                              "experiment.total_frames=2048", "threads=1"],
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0
+    assert "['experiment.total_frames=2048'] would be ignored" in refused.stderr
+    assert find_checkpoint(run_dir) == latest
 
 
 def test_sigint_stops_a_sweep_instead_of_going_on_to_its_next_job(tmp_path):

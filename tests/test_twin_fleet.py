@@ -158,6 +158,8 @@ def test_rotorpy_tracks_a_velocity_step_at_the_default_rate():
     ("scale.metres_per_unit=-1", "metres_per_unit=-1"),
     ("silent_uavs=[7]", "silent_uavs=[7]"),
     ("not_a_key=1", "not_a_key"),
+    ("noise_seed=abc", "noise_seed='abc' must be an integer"),
+    ("vehicle.physics_rate_hz=fast", "vehicle.physics_rate_hz='fast' must be"),
 ])
 def test_bad_fleet_settings_are_rejected_by_name(override, message):
     with pytest.raises(TwinConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):

@@ -126,6 +126,8 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     ({"variants": [{"name": "x", "twin": {"n_agents": 3}}]}, "twin.n_agents=3"),
     ({"variants": [{"name": "x", "conditions": [[0.1]]}]}, "conditions"),
     ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),
+    ({"variants": [{"name": "x", "policy": "nosuch"}]}, "variants.x..policy='nosuch' is neither"),
+    ({"calibration_layouts": 0}, "report.calibration_layouts=0 must be >= 1"),
 ])
 def test_bad_report_settings_are_named(values, named):
     with pytest.raises(TwinConfigError, match=named):

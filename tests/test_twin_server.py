@@ -152,6 +152,7 @@ def test_estimate_follows_the_reported_motion(scripted_fleet):
     ("system_id=1", "system_id=1"),
     ("estimator.accel_std=-1", "accel_std=-1"),
     ("ports=[1, 2]", r"ports=\[1, 2\]"),
+    ("layout_seed=abc", "layout_seed='abc' must be an integer"),
 ])
 def test_bad_twin_settings_are_rejected_by_name(override, message):
     with pytest.raises(TwinConfigError, match=message):

@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite
 
+from flock_torchrl.fields import check_fields
 from flock_torchrl.task import TaskConfig
 
 
@@ -126,6 +127,7 @@ def build_config(config_class: type, values: dict[str, Any]):
     if unknown:
         raise AlgorithmConfigError(f"unknown setting(s) {sorted(unknown)} for "
                                    f"{config_class.__name__}; known: {sorted(names)}")
+    check_fields(config_class, values, AlgorithmConfigError, "algo.")
     try:
         config = config_class(**values)
     except TypeError as error:

@@ -105,10 +105,13 @@ def validate_actor(actor: str, network: NetworkConfig) -> None:
     if network.obstacle_encoder not in OBSTACLE_ENCODERS:
         raise AlgorithmConfigError(f"algo.network.obstacle_encoder={network.obstacle_encoder!r} "
                                    f"is not one of {OBSTACLE_ENCODERS}")
-    for name in ("egocentric", "sub_actor_squash"):
-        if not isinstance(getattr(network, name), bool):
-            raise AlgorithmConfigError(
-                f"algo.network.{name}={getattr(network, name)!r} must be true or false")
+    for name in ("sub_actor_widths", "coupler_widths", "actor_widths", "critic_widths"):
+        widths = getattr(network, name)
+        if any(width < 1 for width in widths):
+            raise AlgorithmConfigError(f"algo.network.{name}={widths!r}: every width must be >= 1")
+    if network.final_layer_init is not None and not network.final_layer_init > 0:
+        raise AlgorithmConfigError(f"algo.network.final_layer_init={network.final_layer_init!r} "
+                                   f"must be > 0 or null")
 
 
 class DDPG(Algorithm):

@@ -22,7 +22,8 @@ from pathlib import Path
 import torch
 
 from flock_torchrl.bench.common import (clock, fmt_rate, format_load, git_state, header,
-                                        interleaved, loadavg, print_table, since, spread,
+                                        interleaved, json_output, loadavg, int_at_least,
+                                        positive_int_list, print_table, since, spread,
                                         write_json)
 
 
@@ -98,28 +99,21 @@ def run_collect(args) -> dict:
     return result
 
 
-def _batch_sizes(text: str) -> list[int]:
-    import argparse
-
-    try:
-        sizes = [int(x) for x in text.split(",") if x]
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--batch-sizes={text!r}: {error}") from error
-    if not sizes or any(s < 1 for s in sizes):
-        raise argparse.ArgumentTypeError(f"--batch-sizes={text!r}: positive integers, please")
-    return sizes
-
-
 def add_parser(sub) -> None:
     p = sub.add_parser("collect", help="Collector (1 process) vs MultiSyncCollector frames/s",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
-    p.add_argument("--batch-sizes", type=_batch_sizes, default=[64, 256, 1024],
+    p.add_argument("--threads", type=int_at_least("--threads"),
+                   default=1, help="torch.set_num_threads (default 1)")
+    p.add_argument("--batch-sizes", type=positive_int_list("--batch-sizes"),
+                   default=[64, 256, 1024],
                    help="total episodes B, comma-separated (default 64,256,1024)")
-    p.add_argument("--workers", type=int, default=2, help="collector processes (default 2)")
-    p.add_argument("--steps", type=int, default=16, help="steps per batch (default 16)")
-    p.add_argument("--repeats", type=int, default=5, help="timed batches per subject")
+    p.add_argument("--workers", type=int_at_least("--workers"),
+                   default=2, help="collector processes (default 2)")
+    p.add_argument("--steps", type=int_at_least("--steps"),
+                   default=16, help="steps per batch (default 16)")
+    p.add_argument("--repeats", type=int_at_least("--repeats"),
+                   default=5, help="timed batches per subject")
     p.add_argument("--algo", default="bcddpg", help="conf/algo of the exploration policy")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    p.add_argument("--json", metavar="PATH", type=json_output, help="write all figures as JSON")
     p.set_defaults(func=run_collect)

@@ -3,12 +3,14 @@ repeats, table printing."""
 
 from __future__ import annotations
 
+import argparse
 import gc
 import os
 import platform
 import statistics
 import sys
 import time
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -135,3 +137,40 @@ def write_json(path: str | None, result: dict) -> None:
     if path:
         write_json_atomic(path, result, default=str)
         print(f"wrote {path}")
+
+
+def int_at_least(name: str, minimum: int = 1) -> Callable[[str], int]:
+    """An argparse type: an integer >= `minimum`, named in the error."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: not an integer") from error
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{name}={value}: must be >= {minimum}")
+        return value
+    return parse
+
+
+def positive_int_list(name: str) -> Callable[[str], list[int]]:
+    """An argparse type: comma-separated integers >= 1."""
+    def parse(text: str) -> list[int]:
+        try:
+            values = [int(x) for x in text.split(",") if x.strip()]
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: not integers") from error
+        if not values or any(v < 1 for v in values):
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: integers >= 1, please")
+        return values
+    return parse
+
+
+def json_output(text: str) -> str:
+    """An argparse type: a path a JSON file can be written to (no file where a folder must be)."""
+    for parent in Path(text).expanduser().absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise argparse.ArgumentTypeError(f"--json={text!r}: {parent} is not a folder")
+            break
+    return text
+

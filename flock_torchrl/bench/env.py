@@ -19,7 +19,8 @@ from typing import Callable
 import torch
 
 from flock_torchrl.bench.common import (clock, cpu_over_wall, fmt_rate, format_load, header,
-                                        interleaved, print_table, since, write_json)
+                                        interleaved, json_output, int_at_least,
+                                        positive_int_list, print_table, since, write_json)
 
 N_AGENTS = 6
 N_OBSTACLES = 6
@@ -358,7 +359,7 @@ def run_env(args) -> dict:
     bad = [s for s in sections if s not in SECTIONS]
     if bad:
         raise SystemExit(f"unknown --sections {bad}; choose from {SECTIONS}")
-    batches = [int(b) for b in args.batch_sizes.split(",") if b.strip()]
+    batches = args.batch_sizes
     head = header(args.threads)
     result = {"command": "flock-bench env " + " ".join(args.argv), "header": head,
               "config": {"batch_sizes": batches, "repeats": args.repeats,
@@ -419,29 +420,34 @@ def add_parser(sub) -> None:
     env = sub.add_parser("env", help="FlockingEnv vs VMAS flocking: step, EnvBase.step, "
                                      "Collector, memory floor",
                          description=__doc__.split("\n\n")[0])
-    env.add_argument("--batch-sizes", default="1,64,1024,4096",
+    env.add_argument("--batch-sizes", type=positive_int_list("--batch-sizes"),
+                     default=[1, 64, 1024, 4096],
                      help="comma-separated B values (default: 1,64,1024,4096)")
-    env.add_argument("--repeats", type=int, default=5, help="timed repeats per figure (median)")
-    env.add_argument("--frames", type=int, default=8192,
+    env.add_argument("--repeats", type=int_at_least("--repeats"),
+                     default=5, help="timed repeats per figure (median)")
+    env.add_argument("--frames", type=int_at_least("--frames"), default=8192,
                      help="target env-steps (B x steps) per repeat (default 8192)")
-    env.add_argument("--min-steps", type=int, default=4, help="fewest steps per repeat")
-    env.add_argument("--max-steps", type=int, default=100, help="most steps per repeat")
-    env.add_argument("--steps", type=int, default=0,
+    env.add_argument("--min-steps", type=int_at_least("--min-steps"),
+                     default=4, help="fewest steps per repeat")
+    env.add_argument("--max-steps", type=int_at_least("--max-steps"),
+                     default=100, help="most steps per repeat")
+    env.add_argument("--steps", type=int_at_least("--steps", 0), default=0,
                      help="fixed steps per repeat for every B (overrides --frames)")
     env.add_argument("--actions", choices=("random", "constant"), default="random",
                      help="random: cycle 16 pre-drawn uniform actions (RandomPolicy in the "
                           "collector); constant: one fixed draw")
-    env.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
+    env.add_argument("--threads", type=int_at_least("--threads"),
+                     default=1, help="torch.set_num_threads (default 1)")
     env.add_argument("--sections", default=",".join(SECTIONS),
                      help=f"comma-separated subset of {','.join(SECTIONS)}")
-    env.add_argument("--floor-batch", type=int, default=4096,
+    env.add_argument("--floor-batch", type=int_at_least("--floor-batch"), default=4096,
                      help="B for the memory-floor estimate (default 4096)")
-    env.add_argument("--copy-mb", type=int, default=256,
+    env.add_argument("--copy-mb", type=int_at_least("--copy-mb"), default=256,
                      help="MiB copied to measure memory bandwidth (default 256)")
-    env.add_argument("--vmas-max-steps", type=int, default=150,
+    env.add_argument("--vmas-max-steps", type=int_at_least("--vmas-max-steps"), default=150,
                      help="VmasEnv max_steps in the collector section (FlockingEnv truncates "
                           "at 150); 0: none")
     env.add_argument("--no-vmas", action="store_true", help="time FlockingEnv only")
     env.add_argument("--seed", type=int, default=0)
-    env.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    env.add_argument("--json", metavar="PATH", type=json_output, help="write all figures as JSON")
     env.set_defaults(func=run_env)

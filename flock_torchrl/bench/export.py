@@ -25,8 +25,9 @@ import time
 import torch
 from tensordict import TensorDict
 
-from flock_torchrl.bench.common import (format_load, git_state, header, interleaved, loadavg,
-                                        print_table, write_json)
+from flock_torchrl.bench.common import (format_load, git_state, header, interleaved,
+                                        json_output, loadavg, int_at_least, print_table,
+                                        write_json)
 
 GOAL_S = 1e-3  # the goal: <= 1 ms per UAV decision
 
@@ -168,34 +169,20 @@ def run_export(args) -> dict:
     return result
 
 
-def _positive_int(name: str):
-    import argparse
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError as error:
-            raise argparse.ArgumentTypeError(f"{name}={text!r}: not an integer") from error
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"{name}={value}: must be >= 1")
-        return value
-    return parse
-
-
 def add_parser(sub) -> None:
     p = sub.add_parser("export", help="per-UAV decision latency: torch vs TorchScript vs ONNX",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("policy", help="policy.pt, a run folder or a checkpoint")
-    p.add_argument("--threads", type=_positive_int("--threads"), default=1,
+    p.add_argument("--threads", type=int_at_least("--threads"), default=1,
                    help="torch and onnxruntime intra-op threads (default 1)")
-    p.add_argument("--calls", type=_positive_int("--calls"), default=500,
+    p.add_argument("--calls", type=int_at_least("--calls"), default=500,
                    help="timed calls per subject per repeat (default 500)")
-    p.add_argument("--repeats", type=_positive_int("--repeats"), default=4,
+    p.add_argument("--repeats", type=int_at_least("--repeats"), default=4,
                    help="interleaved rounds (default 4: 2000 calls per subject)")
-    p.add_argument("--warmup", type=_positive_int("--warmup"), default=200,
+    p.add_argument("--warmup", type=int_at_least("--warmup"), default=200,
                    help="untimed calls per subject first (default 200)")
-    p.add_argument("--obs-steps", type=_positive_int("--obs-steps"), default=20,
+    p.add_argument("--obs-steps", type=int_at_least("--obs-steps"), default=20,
                    help="env steps of real observations to cycle through (default 20)")
     p.add_argument("--seed", type=int, default=0, help="layout seed of those episodes")
-    p.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    p.add_argument("--json", metavar="PATH", type=json_output, help="write all figures as JSON")
     p.set_defaults(func=run_export)

@@ -31,8 +31,8 @@ from pathlib import Path
 import torch
 
 from flock_torchrl.bench.common import (clock, cpu_over_wall, fmt_rate, format_load, git_state,
-                                        header, interleaved, loadavg, print_table, since,
-                                        spread, write_json)
+                                        header, interleaved, json_output, loadavg,
+                                        int_at_least, print_table, since, spread, write_json)
 
 ALGOS = ("bcddpg", "ddpg")  # flock-bench train
 ALL_ALGOS = ("bcddpg", "ddpg", "td3", "maddpg")  # flock-bench algos
@@ -408,27 +408,33 @@ def add_parser(sub) -> None:
 def _add_arguments(p, algos: tuple[str, ...], breakdown_updates: int) -> None:
     p.add_argument("--algos", type=_algo_list, default=list(algos),
                    help=f"comma-separated conf/algo names (default {','.join(algos)})")
-    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
-    p.add_argument("--repeats", type=int, default=5, help="timed repeats per figure (median)")
-    p.add_argument("--num-envs", type=int, default=64, help="env.num_envs B (default 64)")
-    p.add_argument("--batch-size", type=int, default=500,
+    p.add_argument("--threads", type=int_at_least("--threads"),
+                   default=1, help="torch.set_num_threads (default 1)")
+    p.add_argument("--repeats", type=int_at_least("--repeats"),
+                   default=5, help="timed repeats per figure (median)")
+    p.add_argument("--num-envs", type=int_at_least("--num-envs"),
+                   default=64, help="env.num_envs B (default 64)")
+    p.add_argument("--batch-size", type=int_at_least("--batch-size"), default=500,
                    help="experiment.batch_size: agent transitions per update (default 500)")
-    p.add_argument("--updates", type=int, default=40, help="updates per repeat (default 40)")
-    p.add_argument("--collect-batches", type=int, default=4,
+    p.add_argument("--updates", type=int_at_least("--updates"),
+                   default=40, help="updates per repeat (default 40)")
+    p.add_argument("--collect-batches", type=int_at_least("--collect-batches"), default=4,
                    help="collector batches per repeat (default 4)")
-    p.add_argument("--frames-per-batch", type=int, default=0,
+    p.add_argument("--frames-per-batch", type=int_at_least("--frames-per-batch", 0), default=0,
                    help="experiment.frames_per_batch (default: conf's 1024, rounded up to a "
                         "multiple of --num-envs)")
-    p.add_argument("--prefill-frames", type=int, default=8192,
+    p.add_argument("--prefill-frames", type=int_at_least("--prefill-frames", 0), default=8192,
                    help="frames collected into the buffer before timing (default 8192)")
-    p.add_argument("--warmup-updates", type=int, default=3, help="untimed updates first")
-    p.add_argument("--breakdown-updates", type=int, default=breakdown_updates,
+    p.add_argument("--warmup-updates", type=int_at_least("--warmup-updates", 0),
+                   default=3, help="untimed updates first")
+    p.add_argument("--breakdown-updates", type=int_at_least("--breakdown-updates", 0),
+                   default=breakdown_updates,
                    help="updates in the per-component breakdown (0: no breakdown)")
-    p.add_argument("--profile-top", type=int, default=10,
+    p.add_argument("--profile-top", type=int_at_least("--profile-top", 0), default=10,
                    help="operators listed from the profiler (default 10)")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="extra Hydra override for both algorithms, e.g. experiment=paper "
                         "(repeatable)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    p.add_argument("--json", metavar="PATH", type=json_output, help="write all figures as JSON")
     p.set_defaults(func=run_train)

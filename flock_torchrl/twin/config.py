@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 
 import yaml
 
+from flock_torchrl.fields import check_fields
 from flock_torchrl.twin.scale import TwinConfigError
 
 T = TypeVar("T")
@@ -64,6 +65,8 @@ def build(cls: type[T], values: dict[str, Any], prefix: str = "") -> T:
             kwargs[name] = build(hint, value, f"{prefix}{name}.")
         else:
             kwargs[name] = value
+    check_fields(cls, {k: v for k, v in values.items() if not dataclasses.is_dataclass(hints[k])},
+                 TwinConfigError, prefix)
     try:
         return cls(**kwargs)
     except TypeError as error:

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from flock_torchrl.results import write_json_atomic
-from flock_torchrl.twin.config import build, merge, parse_overrides
+from flock_torchrl.twin.config import build, load_config, merge, parse_overrides
 from flock_torchrl.twin.links import LinkConfig, LinkRelays, LinksConfig
 from flock_torchrl.twin.scale import TwinConfigError, require
 
@@ -52,6 +52,20 @@ class FlightConfig:
                 f"flight.restart_twin_at_s={self.restart_twin_at_s!r} must be > 0 or None")
         require(self.timeout_s > 0, f"flight.timeout_s={self.timeout_s!r} must be > 0")
 
+    def check_processes(self) -> None:
+        """The fleet's and the twin's settings as the flight will start them, checked before
+        either process starts."""
+        from flock_torchrl.twin.fleet import FleetConfig
+        from flock_torchrl.twin.server import TwinConfig
+
+        for name, cls, overrides in (
+                ("fleet", FleetConfig, self.fleet),
+                ("twin", TwinConfig, [f"policy={self.policy}", *self.twin])):
+            try:
+                load_config(cls, None, [*_common(self), *overrides])
+            except TwinConfigError as error:
+                raise TwinConfigError(f"flight.{name}: {error}") from error
+
 
 def _common(cfg: FlightConfig) -> list[str]:
     return [f"n_agents={cfg.n_agents}", f"n_obstacles={cfg.n_obstacles}",
@@ -75,6 +89,7 @@ def start_twin(cfg: FlightConfig, out: Path, ports: list[int] | None,
 
 
 def run_flight(cfg: FlightConfig, out: str | Path) -> dict[str, Any]:
+    cfg.check_processes()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     deadline = time.monotonic() + cfg.timeout_s
@@ -133,6 +148,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     cfg = build(FlightConfig, merge({}, parse_overrides(args.overrides)))
     result = run_flight(cfg, args.out)
+    twin_dir = "twin" if result["twin_restarted_at_s"] is None else "twin_restarted"
+    for name, folder in (("fleet", "fleet"), ("twin", twin_dir)):
+        if result[f"{name}_rc"] != 0:
+            raise SystemExit(f"error: the {name} exited with {result[f'{name}_rc']}; its output: "
+                             f"{Path(args.out) / folder / 'stdout.txt'}")
     metrics = result["fleet"]["metrics"] if result["fleet"] else {}
     print(json.dumps({k: v.get("mean") for k, v in metrics.items() if isinstance(v, dict)}))
 

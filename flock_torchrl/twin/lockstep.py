@@ -27,7 +27,7 @@ from flock_torchrl.results import write_json_atomic
 from flock_torchrl.twin.config import build, merge, parse_overrides
 from flock_torchrl.twin.fleet import Fleet, FleetConfig
 from flock_torchrl.twin.links import LinkConfig, LinkQueue, LinksConfig
-from flock_torchrl.twin.scale import require
+from flock_torchrl.twin.scale import TwinConfigError, require
 from flock_torchrl.twin.server import TwinConfig, TwinServer
 
 CLOCK_EPSILON_S = 1e-9  # the twin's schedule is a float sum of steps; tick times are products
@@ -138,7 +138,11 @@ def main(argv: list[str] | None = None) -> None:
                         "(uplink.latency_s=0.1, fleet.vehicle.model=hummingbird, ...)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    flight = build(LockstepFlight, parse_overrides(args.overrides))
+    try:
+        flight = build(LockstepFlight, parse_overrides(args.overrides))
+        flight.configs()
+    except TwinConfigError as error:
+        parser.error(str(error))
     result = fly(flight)
     for key in ("twin_server", "trajectory", "fleet_pilots"):
         result.pop(key)

@@ -32,13 +32,14 @@ import torch
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.evaluate import load_policy
 from flock_torchrl.metrics import evaluate_metrics
+from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.twin.calibration import calibrate
 from flock_torchrl.twin.config import load_config
 from flock_torchrl.twin.links import LinkConfig
 from flock_torchrl.twin.lockstep import LockstepFlight, fly
-from flock_torchrl.twin.scale import require
+from flock_torchrl.twin.scale import TwinConfigError, require
 
 CALIBRATED = "calibrated"
 WITH_LINK_DELAY = "calibrated_with_link_delay"
@@ -98,6 +99,13 @@ class ReportConfig:
                 f"report.workers={self.workers!r} must be an int >= 1")
         require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
                 f"report.velocity_lag={self.velocity_lag!r} must be in (0, 1] or null")
+        for name in ("calibration_layouts", "calibration_horizon_steps"):
+            require(getattr(self, name) >= 1, f"report.{name}={getattr(self, name)!r} must be >= 1")
+        for key, policy in [("calibration_policy", self.calibration_policy),
+                            *((f"variants[{v.name}].policy", v.policy) for v in self.variants)]:
+            require(policy in POLICY_NAMES or ":" in policy or Path(policy).expanduser().exists(),
+                    f"report.{key}={policy!r} is neither a registered controller "
+                    f"{list(POLICY_NAMES)}, a module:factory nor an existing run or policy file")
         for v in self.variants:  # every flight's fleet, twin and scale settings, before any
             self.flight(policy=v.policy,
                         twin={k: _resolve(x, 0.5) for k, x in v.twin.items()}).configs()
@@ -349,7 +357,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("overrides", nargs="*", help="key=value overrides")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = load_config(ReportConfig, args.config, args.overrides)
+    try:
+        cfg = load_config(ReportConfig, args.config, args.overrides)
+    except TwinConfigError as error:
+        parser.error(str(error))
     report = run(cfg, Path(args.out))
     print(f"wrote {args.out}/report.json, report.md, sim_to_real_F1.png in "
           f"{report['seconds']:.0f} s")
