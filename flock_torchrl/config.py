@@ -325,6 +325,10 @@ class TrainConfig:
             raise TrainConfigError(f"experiment.restart_without_onset_frames={limit!r} must be "
                                    f">= 1 and below experiment.total_frames={exp.total_frames}, "
                                    f"or null")
+        if limit < exp.eval_every_frames:
+            raise TrainConfigError(f"experiment.restart_without_onset_frames={limit} comes before "
+                                   f"the first periodic evaluation (experiment.eval_every_frames="
+                                   f"{exp.eval_every_frames}), which is what sees an onset")
         if not 0 < exp.onset_f1 <= 1:
             raise TrainConfigError(f"experiment.onset_f1={exp.onset_f1!r} must be in (0, 1]")
         if exp.max_restarts < 1:

@@ -143,6 +143,8 @@ def test_paper_preset_uses_table_one():
     ("experiment.restart_without_onset_frames=0", "restart_without_onset_frames=0 must be"),
     ("experiment.restart_without_onset_frames=1024",
      "restart_without_onset_frames=1024 must be >= 1 and below experiment.total_frames=1024"),
+    ("experiment.restart_without_onset_frames=256",
+     "restart_without_onset_frames=256 comes before the first periodic evaluation"),
     ("experiment.restart_without_onset_frames=512 experiment.onset_f1=0", "onset_f1=0.0"),
     ("experiment.restart_without_onset_frames=512 experiment.max_restarts=0", "max_restarts=0"),
     ("seed=950000 experiment.restart_without_onset_frames=512",
