@@ -221,7 +221,7 @@ def load_trained_policy(path: str | Path, device: str | torch.device = "cpu") ->
                          map_location=device, tensor_load_kwargs=LOAD_KWARGS)
         config, actor_state = result.values["config"], captured
         frames = result.values["counters"]["frames"]
-    cfg = train_config_from_hydra(config)
+    cfg = train_config_from_hydra(config, run_inputs=False)
     actor = build_actor(cfg, device)
     actor.load_state_dict(actor_state)
     return TrainedPolicy(actor.eval(), cfg.algo_name, cfg.env.history_length, frames, cfg,

@@ -167,7 +167,10 @@ class TrainConfig:
         except AlgorithmConfigError as error:
             raise TrainConfigError(str(error)) from error
 
-    def validate(self) -> "TrainConfig":
+    def validate(self, run_inputs: bool = True) -> "TrainConfig":
+        """Raise `TrainConfigError` naming the first bad setting; return self. `run_inputs`:
+        also what starting the run needs (init_from's checkpoint, ddpg_checkpoint, the logger
+        packages); false for the saved config of a trained policy, which only builds it."""
         exp, env = self.experiment, self.env
         check_fields(TrainConfig, instance_values(self), TrainConfigError)
         if not (isinstance(env.collision_margin, (int, float))
@@ -226,7 +229,7 @@ class TrainConfig:
         if self.init_from is not None and self.resume is not None:
             raise TrainConfigError(f"init_from={self.init_from!r} starts a new run and resume="
                                    f"{self.resume!r} continues one: give one of them")
-        if self.init_from is not None:
+        if run_inputs and self.init_from is not None and self.resume is None:
             self._validate_init_from()
         if exp.max_grad_norm is not None and not exp.max_grad_norm > 0:
             raise TrainConfigError(f"experiment.max_grad_norm={exp.max_grad_norm!r} must be > 0 "
@@ -270,7 +273,7 @@ class TrainConfig:
         if set(self.logger.backends) - known_loggers:
             raise TrainConfigError(f"logger.backends={self.logger.backends!r}: known are "
                                    f"{sorted(known_loggers)}")
-        for backend, module in LOGGER_MODULES.items():
+        for backend, module in LOGGER_MODULES.items() if run_inputs else ():
             if backend in self.logger.backends and importlib.util.find_spec(module) is None:
                 raise TrainConfigError(f"logger.backends={self.logger.backends!r}: {backend} "
                                        f"needs the package {module!r}, which is not installed")
@@ -281,7 +284,7 @@ class TrainConfig:
         if device.type == "cuda" and not torch.cuda.is_available():
             raise TrainConfigError(f"device={self.device!r} but no CUDA device is available")
         if exp.final_eval and env.kind != "vmas":
-            self._validate_final_eval()
+            self._validate_final_eval(run_inputs)
         return self
 
     def _validate_init_from(self) -> None:
@@ -302,13 +305,13 @@ class TrainConfig:
                                        f"{key}={saved_value!r}, this run has {value!r}: the "
                                        f"networks must match")
 
-    def _validate_final_eval(self) -> None:
+    def _validate_final_eval(self, run_inputs: bool) -> None:
         """The evaluation the run ends with, checked now rather than after training."""
         from flock_torchrl.evaluate import EvalConfigError, final_eval_config
 
         extra = self.ddpg_checkpoint
-        if extra is not None:
-            label, sep, inner = extra.partition("=")
+        if run_inputs and extra is not None:
+            _, sep, inner = extra.partition("=")
             path = Path(inner if sep and not Path(extra).expanduser().exists() else extra)
             if not path.expanduser().exists():
                 raise TrainConfigError(f"ddpg_checkpoint={extra!r}: {path} does not exist")
@@ -406,20 +409,21 @@ def check_resume_overrides(resume: str, overrides: list[str]) -> None:
                                f"{list(RESUME_OVERRIDABLE)}")
 
 
-def train_config_from_hydra(cfg: DictConfig | dict) -> TrainConfig:
-    """Check a composed Hydra config against the `TrainConfig` schema and validate it."""
+def train_config_from_hydra(cfg: DictConfig | dict, run_inputs: bool = True) -> TrainConfig:
+    """Check a composed Hydra config against the `TrainConfig` schema and validate it
+    (`TrainConfig.validate`)."""
     try:
         merged = OmegaConf.merge(OmegaConf.structured(TrainConfig), cfg)
         config = OmegaConf.to_object(merged)
     except Exception as error:  # omegaconf's errors name the key and the value
         raise TrainConfigError(str(error)) from error
-    return config.validate()
+    return config.validate(run_inputs)
 
 
 def resumed_config(saved: dict[str, Any], requested: TrainConfig) -> TrainConfig:
     """The saved config of a run, with the few settings a resume may change taken from
     `requested` (`RESUME_OVERRIDABLE`); everything else must stay as the run started."""
-    config = train_config_from_hydra(saved)
+    config = train_config_from_hydra(saved, run_inputs=False)
     for dotted in RESUME_OVERRIDABLE:
         *parents, leaf = dotted.split(".")
         source, target = requested, config

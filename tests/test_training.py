@@ -726,7 +726,10 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   *[f"recipes/{a}_sig03_m6_seed{s}_best.pt" for a in
                                     ("bcddpg_c256pp", "ddpg") for s in (0, 1, 2, 3, 4, 5)],
                                   "recipes/ddpg_avg_m6_seed5_last.pt",
-                                  "recipes/bcddpg_c256trk_m6_seed1_last.pt"])
+                                  "recipes/bcddpg_c256trk_m6_seed1_last.pt",
+                                  # fine-tunes whose init_from run is not in the repository
+                                  "twin/bcddpg_twin_seed2_best.pt",
+                                  "twin/bcddpg_twin_delay2_seed2_best.pt"])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)

@@ -88,10 +88,12 @@ class ContinualLearner:
         path = Path(cfg.checkpoint).expanduser()
         if path.is_file():  # a learner state file (save_learner_state)
             saved = torch.load(path, map_location="cpu", **LOAD_KWARGS)
-            train_cfg, state = train_config_from_hydra(saved["config"]), saved["algorithm"]
+            train_cfg = train_config_from_hydra(saved["config"], run_inputs=False)
+            state = saved["algorithm"]
         else:
             checkpoint = find_checkpoint(path)
-            train_cfg, state = train_config_from_hydra(read_saved_config(checkpoint)), None
+            train_cfg = train_config_from_hydra(read_saved_config(checkpoint), run_inputs=False)
+            state = None
         if train_cfg.env.kind != "flocking":
             raise TwinConfigError(f"twin.continual.checkpoint={cfg.checkpoint!r} was trained on "
                                   f"env.kind={train_cfg.env.kind!r}; the twin mirrors the "
@@ -241,7 +243,7 @@ def save_learner_state(run: str | Path, out: str | Path) -> Path:
     checkpoint, without its replay buffer: a small file `continual.checkpoint` accepts."""
     checkpoint = find_checkpoint(run)
     config = read_saved_config(checkpoint)
-    algorithm = build_algorithm(train_config_from_hydra(config))
+    algorithm = build_algorithm(train_config_from_hydra(config, run_inputs=False))
     load_algorithm_state(algorithm, checkpoint)
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
