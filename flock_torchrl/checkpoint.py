@@ -211,8 +211,12 @@ def load_trained_policy(path: str | Path, device: str | torch.device = "cpu") ->
     if path.is_dir() and (path / "policy.pt").exists():
         path = path / "policy.pt"
     if path.is_file():
-        payload = torch.load(path, map_location=device, **LOAD_KWARGS)
-        config, actor_state, frames = payload["config"], payload["actor"], payload["frames"]
+        try:
+            payload = torch.load(path, map_location=device, **LOAD_KWARGS)
+            config, actor_state, frames = payload["config"], payload["actor"], payload["frames"]
+        except Exception as error:
+            raise ValueError(f"{path} is not a trained policy (policy.pt: the actor's weights "
+                             f"and its config) that torch can load: {error!r}") from error
     else:
         captured: dict[str, Any] = {}
         ck = Checkpoint(policy=_StateHolder(dict, captured.update), config={}, counters={})

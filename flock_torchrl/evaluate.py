@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from flock_torchrl import CONF_DIR
 from flock_torchrl.config import TRAINING_SEED_LIMIT
+from flock_torchrl.dynamics import observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.fields import check_fields, instance_values
 from flock_torchrl.metrics import evaluate_metrics
@@ -123,6 +124,7 @@ def load_policy(spec: str, task: TaskConfig, device: str = "cpu") -> LoadedPolic
             trained = load_trained_policy(spec, device)
         except Exception as error:
             raise EvalConfigError(f"policy {spec!r} cannot be loaded: {error}") from error
+        check_trained_for(spec, trained.config, task)
         return LoadedPolicy(trained.module, f"{trained.name}_seed{trained.config.seed}",
                             trained.history_length, trained.neighbour_history)
     if ":" in spec:
@@ -131,11 +133,34 @@ def load_policy(spec: str, task: TaskConfig, device: str = "cpu") -> LoadedPolic
             factory = getattr(importlib.import_module(module_name), attr)
         except (ImportError, AttributeError) as error:
             raise EvalConfigError(f"policy {spec!r} cannot be imported: {error}") from error
-        policy = factory(task) if callable(factory) and not isinstance(factory, torch.nn.Module) \
-            else factory
+        policy = factory
+        if callable(factory) and not isinstance(factory, torch.nn.Module):
+            try:
+                policy = factory(task)
+            except Exception as error:
+                raise EvalConfigError(f"policy {spec!r}: {attr}(task) failed: {error!r}") \
+                    from error
+        if not isinstance(policy, torch.nn.Module):
+            raise EvalConfigError(f"policy {spec!r} gave {type(policy).__name__}, not a "
+                                  f"torch.nn.Module (a TensorDictModule reading the task's keys)")
         return LoadedPolicy(policy.to(device), policy_label(attr))
     raise EvalConfigError(f"policy {spec!r} is neither a registered name {list(POLICY_NAMES)}, "
                           f"a 'package.module:factory' path, nor an existing run or checkpoint")
+
+
+def check_trained_for(spec: str, train_cfg, task: TaskConfig) -> None:
+    """A trained actor reads observation blocks of the sizes it was trained on: refuse a task
+    whose blocks differ (fewer UAVs than its neighbour slots, other sensed obstacle slots)."""
+    if train_cfg.env.kind == "vmas":
+        raise EvalConfigError(f"policy {spec!r} was trained on env.kind='vmas' "
+                              f"({train_cfg.env.scenario}), not on the flocking task")
+    trained, here = observation_sizes(train_cfg.env.task_config()), observation_sizes(task)
+    if trained != here:
+        differ = {k: (trained[k], here[k]) for k in trained if trained[k] != here[k]}
+        raise EvalConfigError(f"policy {spec!r} reads observation blocks of sizes {trained}; "
+                              f"this task's (n_agents={task.n_agents}, n_observed_neighbours="
+                              f"{task.k_observed_neighbours}, n_observed_obstacles="
+                              f"{task.n_observed_obstacles}) differ: {differ} (trained, here)")
 
 
 def policy_label(spec: str) -> str:

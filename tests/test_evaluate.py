@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -34,12 +35,18 @@ def test_default_config_is_the_paper_protocol():
     ("+task.dt=abc", "dt='abc' must be a finite number"),
     ("seed=-5", "seed=-5 must be >= 1000000"), ("scene_seed=-1", "scene_seed=-1 must be >= 0"),
     ("device=foo", "device='foo' is not a torch device"),
+    ("policies=[os:getcwd]", "policy 'os:getcwd': getcwd.task. failed"),
+    ("policies=[math:pi]", "policy 'math:pi' gave float, not a torch.nn.Module"),
+    (f"policies=[{Path(__file__).parent.parent}/results/train_r200/bcddpg_seed2_best.pt] n_agents=4",
+     "reads observation blocks of sizes .*'obs_neighbours': .25, 15."),
+    (f"policies=[{Path(__file__).parent.parent}/results/twin/bcddpg_twin_seed2_learner.pt]",
+     "bcddpg_twin_seed2_learner.pt is not a trained policy"),
 ])
 def test_bad_settings_are_named_before_any_episode(override, named, tmp_path):
     with pytest.raises(EvalConfigError, match=named):
-        cfg = eval_config(override)
+        cfg = eval_config(*override.split())
         for spec in cfg.policies:
-            load_policy(spec, TaskConfig())
+            load_policy(spec, cfg.task_for(cfg.n_obstacles[0]))
     assert not any(tmp_path.iterdir())
 
 
