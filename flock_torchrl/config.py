@@ -211,6 +211,10 @@ class TrainConfig:
         for name, value in non_negative.items():
             if value < 0:
                 raise TrainConfigError(f"{name}={value!r} must be >= 0")
+        if exp.warmup_frames > exp.total_frames:
+            raise TrainConfigError(f"experiment.warmup_frames={exp.warmup_frames} is above "
+                                   f"experiment.total_frames={exp.total_frames}: no update "
+                                   f"would run")
         if exp.frames_per_batch % env.num_envs:
             raise TrainConfigError(f"experiment.frames_per_batch={exp.frames_per_batch} must be "
                                    f"a multiple of env.num_envs={env.num_envs}")

@@ -177,6 +177,7 @@ def test_paper_preset_uses_table_one():
     ("env=vmas_navigation algo.actor=mlp env.collision_margin=0.01",
      "collision_margin=0.01 widens the flocking task's collision distances"),
     ("experiment.max_grad_norm=-1", "max_grad_norm=-1.0 must be > 0 or null"),
+    ("experiment.warmup_frames=2048", "warmup_frames=2048 is above experiment.total_frames=1024"),
     ("experiment.max_wall_minutes=nan", "max_wall_minutes=nan must be null or a number"),
     ("+env.task.n_agents=3", "env.task.n_agents=3: set env.n_agents instead"),
     ("+env.task.dt=abc", "dt='abc' must be a finite number"),
