@@ -44,9 +44,9 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    if cfg.get("resume"):  # before the composed config, which a resume mostly ignores
+        check_resume_overrides(cfg.resume, list(HydraConfig.get().overrides.task))
     train_cfg = train_config_from_hydra(cfg)
-    if train_cfg.resume:
-        check_resume_overrides(train_cfg.resume, list(HydraConfig.get().overrides.task))
     stats = run(train_cfg, Path(HydraConfig.get().runtime.output_dir))
     exit_if_signalled(stats)
 
