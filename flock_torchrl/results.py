@@ -140,6 +140,17 @@ def _mean_or_nan(entry: dict | None) -> float:
     return math.nan if value is None else float(value)
 
 
+def read_json(path: Path | str) -> Any:
+    """The JSON in `path`; a missing or malformed file is an error that names it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"{path} does not exist") from error
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not a JSON file: {error}") from error
+
+
 def write_json_atomic(path: Path | str, payload: dict, indent: int = 2,
                       default: Callable[[Any], Any] | None = None) -> None:
     """Write strict JSON (NaN and infinities as null) through a temporary file, so a crash never

@@ -9,10 +9,9 @@ folders) and the single policies of `--policies`, as markdown.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from flock_torchrl.results import over_seeds
+from flock_torchrl.results import over_seeds, read_json
 
 
 def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict, bool]]:
@@ -20,7 +19,7 @@ def rows(eval_dirs: list[str], singles: list[str]) -> list[tuple[str, dict, bool
     the mean of the seed means and its t interval), then the single policies asked for."""
     results, protocol = {}, None
     for folder in eval_dirs:
-        saved = json.loads((Path(folder) / "metrics.json").read_text())
+        saved = read_json(Path(folder) / "metrics.json")
         cfg = {k: saved["config"][k] for k in ("episodes", "seed", "n_agents", "task")}
         if protocol not in (None, cfg):
             raise SystemExit(f"{folder}: evaluated with {cfg}, the others with {protocol}")

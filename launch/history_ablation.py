@@ -23,7 +23,6 @@ F3. One torch thread.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.history import NEIGHBOUR_HISTORY
 from flock_torchrl.evaluate import EvalConfig, layout_seed
 from flock_torchrl.metrics import evaluate_metrics, summarize
-from flock_torchrl.results import write_json_atomic
+from flock_torchrl.results import read_json, write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 
 VARIANTS = ("window", "past_zeroed", "present_repeated")
@@ -145,7 +144,7 @@ def main() -> None:
         if args.policies or not path.is_file():
             parser.error(f"--summarize {args.summarize!r} takes an existing report and no "
                          f"policies (got {args.policies})")
-        report = json.loads(path.read_text())
+        report = read_json(path)
         report["change"] = changes(report, groups)
         report["change_command"] = "python launch/history_ablation.py " + " ".join(sys.argv[1:])
         print_changes(report["change"])

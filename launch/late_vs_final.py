@@ -14,12 +14,11 @@ rank-sum test of the two (`p_less`: the late runs lower).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from learning_onset import is_late
 
-from flock_torchrl.results import SEED_LABEL, write_json_atomic
+from flock_torchrl.results import SEED_LABEL, read_json, write_json_atomic
 from flock_torchrl.stats import rank_sum_test
 
 
@@ -80,8 +79,8 @@ def main() -> None:
         if not (sep and onset_group and policy):
             raise SystemExit(f"--pair {pair!r}: expected ONSETS_GROUP=POLICY")
         pairs.append((onset_group, policy))
-    result = late_vs_final(json.loads(args.onsets.read_text()),
-                           json.loads(args.metrics.read_text())["metrics"], pairs,
+    result = late_vs_final(read_json(args.onsets),
+                           read_json(args.metrics)["metrics"], pairs,
                            str(args.obstacles), args.metric)
     result["command"] = (f"python launch/late_vs_final.py {args.out} {args.onsets} {args.metrics}"
                          + "".join(f" --pair {pair}" for pair in args.pair)

@@ -25,20 +25,19 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 from pathlib import Path
 
 from flock_torchrl.results import (compare_seed_groups, eval_protocol, over_seeds,
-                                   seed_group_above_policy, seed_group_against_value,
-                                   write_json_atomic)
+                                   read_json, seed_group_above_policy,
+                                   seed_group_against_value, write_json_atomic)
 
 
 def merge(paths: list[Path], drop: tuple[str, ...] = (),
           substitute: dict[str, str] | None = None) -> dict:
     """The protocol, every policy's per-M metrics and the over-seeds summary of `paths`, without
     the labels in `drop`, and with `substitute`'s replacements' metrics under its labels."""
-    payloads = [json.loads(path.read_text()) for path in paths]
+    payloads = [read_json(path) for path in paths]
     protocol = eval_protocol(payloads[0])
     results: dict = {}
     for path, payload in zip(paths, payloads):

@@ -17,11 +17,10 @@ below `--alpha` at each M (an intersection-union test).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from flock_torchrl.results import (compare_seed_groups, eval_protocol, seed_group_above_policy,
-                                   seed_groups, write_json_atomic)
+from flock_torchrl.results import (compare_seed_groups, eval_protocol, read_json,
+                                   seed_group_above_policy, seed_groups, write_json_atomic)
 from flock_torchrl.stats import inverse_normal_combination
 
 
@@ -101,7 +100,7 @@ def main() -> None:
     for path in args.stage:
         if not path.is_file():
             parser.error(f"--stage {path} is not a file")
-    stages = [json.loads(path.read_text()) for path in args.stage]
+    stages = [read_json(path) for path in args.stage]
     tests = ([("compare", a, b) for a, b in args.compare]
              + [("against", a, b) for a, b in args.against])
     try:

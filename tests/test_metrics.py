@@ -12,7 +12,7 @@ from flock_torchrl.dynamics import ARRIVED, COLLIDED, FLYING
 from flock_torchrl.envs import FlockingEnv
 from flock_torchrl.metrics import (aggregate, collision_causes, evaluate_metrics,
                                    per_episode_metrics, summarize)
-from flock_torchrl.results import METRIC_NAMES, write_json_atomic
+from flock_torchrl.results import METRIC_NAMES, read_json, write_json_atomic
 from flock_torchrl.stats import (fisher_exact_test, inverse_normal_combination, one_sample_t_test,
                                  rank_sum_test, student_t_quantile, summarize_values, welch_test)
 from flock_torchrl.task import TaskConfig
@@ -195,6 +195,12 @@ def test_results_json_is_strict_and_a_failed_write_keeps_the_file(tmp_path):
         write_json_atomic(path, {"a": object()})
     assert json.loads(path.read_text())["a"][0] == 1.0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+    assert read_json(path)["a"][0] == 1.0
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json is not a JSON file"):
+        read_json(tmp_path / "bad.json")
+    with pytest.raises(FileNotFoundError, match="missing.json does not exist"):
+        read_json(tmp_path / "missing.json")
 
 
 def test_results_and_statistics_import_no_torch():
