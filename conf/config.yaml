@@ -10,8 +10,9 @@ seed: 0  # seeds torch and the env's layouts; must stay below 1000000 (evaluatio
 device: cpu  # torch device of env, networks and buffer
 threads: 1  # torch CPU threads (1 is fastest on small shared machines)
 resume: null  # a run folder or checkpoint folder to continue exactly where it stopped
-init_from: null  # a run folder or checkpoint: a new run starting from its networks and optimizers (fine-tuning)
+init_from: null  # a run folder or checkpoint: a new run starting from its networks and optimizer moments, with this run's learning rates and noise (fine-tuning)
 ddpg_checkpoint: null  # a DDPG run folder to add to the final evaluation
+check_only: false  # true: check the settings (of every job, with -m) and exit without training
 
 hydra:
   run:

@@ -142,6 +142,7 @@ class TrainConfig:
     resume: str | None = None  # a run folder or checkpoint to continue
     init_from: str | None = None  # a run folder or checkpoint whose networks a new run starts from
     ddpg_checkpoint: str | None = None  # a DDPG run to compare with in the final evaluation
+    check_only: bool = False  # check the settings (every job of a sweep) and exit, training nothing
 
     @property
     def algo_name(self) -> str:
@@ -404,8 +405,9 @@ LOGGER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlf
 def check_resume_overrides(resume: str, overrides: list[str]) -> None:
     """Name the command-line overrides a resume would ignore: it continues the run's saved config
     and takes only `RESUME_OVERRIDABLE` (and Hydra's own settings) from its command line."""
+    taken = (*RESUME_OVERRIDABLE, "resume", "check_only")
     ignored = [o for o in overrides
-               if (key := o.lstrip("+~").split("=", 1)[0]) not in (*RESUME_OVERRIDABLE, "resume")
+               if (key := o.lstrip("+~").split("=", 1)[0]) not in taken
                and not key.startswith("hydra")]
     if ignored:
         raise TrainConfigError(f"resume={resume!r} continues the run as it was configured; "

@@ -47,6 +47,12 @@ def main(cfg: DictConfig) -> None:
     if cfg.get("resume"):  # before the composed config, which a resume mostly ignores
         check_resume_overrides(cfg.resume, list(HydraConfig.get().overrides.task))
     train_cfg = train_config_from_hydra(cfg)
+    if train_cfg.check_only:
+        if train_cfg.resume:
+            resumed_config(read_saved_config(find_checkpoint(train_cfg.resume)), train_cfg)
+        print(f"flock-train: settings checked, nothing trained "
+              f"({' '.join(HydraConfig.get().overrides.task)})")
+        return
     stats = run(train_cfg, Path(HydraConfig.get().runtime.output_dir))
     exit_if_signalled(stats)
 

@@ -12,6 +12,15 @@ shift || true
 seeds=${SEEDS:-0,1,2}
 launch=(-m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "seed=${seeds}"
         experiment.final_eval=false)
+# every job's settings first, so that a bad one stops the sweeps before any job trains
+if [[ -n ${OFF_POLICY-bcddpg,ddpg,td3,maddpg} ]]; then
+  flock-train -m "seed=${seeds}" "algo=${OFF_POLICY-bcddpg,ddpg,td3,maddpg}" "$@" \
+    check_only=true "hydra.sweep.dir=$(mktemp -d)" > /dev/null
+fi
+if [[ -n ${ON_POLICY-ippo,mappo} ]]; then
+  flock-train -m "seed=${seeds}" "algo=${ON_POLICY-ippo,mappo}" experiment=ppo "$@" \
+    check_only=true "hydra.sweep.dir=$(mktemp -d)" > /dev/null
+fi
 if [[ -n ${OFF_POLICY-bcddpg,ddpg,td3,maddpg} ]]; then
   flock-train "${launch[@]}" "algo=${OFF_POLICY-bcddpg,ddpg,td3,maddpg}" \
     "hydra.sweep.dir=${out}/off_policy" "$@"

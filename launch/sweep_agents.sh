@@ -9,9 +9,11 @@ set -euo pipefail
 out=${1:-multirun/agents}
 shift || true
 agents=${AGENTS:-6,9,12}
-flock-train -m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "seed=${SEEDS:-0,1,2}" \
-  "algo=${ALGOS:-bcddpg,ddpg}" "env.n_agents=${agents}" experiment.final_eval=false \
-  "hydra.sweep.dir=${out}/runs" "$@"
+jobs=("seed=${SEEDS:-0,1,2}" "algo=${ALGOS:-bcddpg,ddpg}" "env.n_agents=${agents}"
+      experiment.final_eval=false "hydra.sweep.dir=${out}/runs" "$@")
+# every job's settings first, so that a bad one stops the sweep before any job trains
+flock-train -m "${jobs[@]}" check_only=true "hydra.sweep.dir=$(mktemp -d)" > /dev/null
+flock-train -m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "${jobs[@]}"
 for n in ${agents//,/ }; do
   policies=$(ls -d "${out}"/runs/*_n"${n}"_seed*/ | sed 's:/$::' | paste -sd, -)
   # shellcheck disable=SC2086

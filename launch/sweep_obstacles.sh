@@ -8,10 +8,12 @@
 set -euo pipefail
 out=${1:-multirun/obstacles}
 shift || true
-flock-train -m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "seed=${SEEDS:-0,1,2}" \
-  "algo=${ALGOS:-bcddpg}" "env.n_obstacles=${OBSTACLES:-5,6,7,8,9,10}" \
-  experiment.final_eval=false "hydra.sweep.dir=${out}/runs" \
-  'hydra.sweep.subdir=${hydra.job.num}_${algo.name}_m${env.n_obstacles}_seed${seed}' "$@"
+jobs=("seed=${SEEDS:-0,1,2}" "algo=${ALGOS:-bcddpg}" "env.n_obstacles=${OBSTACLES:-5,6,7,8,9,10}"
+      experiment.final_eval=false "hydra.sweep.dir=${out}/runs"
+      'hydra.sweep.subdir=${hydra.job.num}_${algo.name}_m${env.n_obstacles}_seed${seed}' "$@")
+# every job's settings first, so that a bad one stops the sweep before any job trains
+flock-train -m "${jobs[@]}" check_only=true "hydra.sweep.dir=$(mktemp -d)" > /dev/null
+flock-train -m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "${jobs[@]}"
 policies=$(ls -d "${out}"/runs/*_m*_seed*/ | sed 's:/$::' | paste -sd, -)
 # shellcheck disable=SC2086
 flock-eval "policies=[${policies},apf_tight,apf_spread]" "hydra.run.dir=${out}/eval" ${EVAL:-}

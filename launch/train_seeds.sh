@@ -7,6 +7,8 @@
 set -euo pipefail
 sweep_dir=${1:-multirun/train/seeds}
 shift || true
+flock-train -m seed=0,1,2 algo=bcddpg,ddpg "$@" check_only=true "hydra.sweep.dir=$(mktemp -d)" \
+  > /dev/null  # every job's settings, before any trains
 flock-train -m seed=0,1,2 algo=bcddpg,ddpg experiment.final_eval=false "hydra.sweep.dir=${sweep_dir}" "$@"
 policies=$(ls -d "${sweep_dir}"/*/ | sed 's:/$::' | paste -sd, -)
 flock-eval "policies=[${policies},apf_tight,apf_spread]" "hydra.run.dir=${sweep_dir}/eval"

@@ -90,6 +90,13 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
         assert saved["config"]["n_agents"] == n
         assert set(saved["metrics"]) == {"ddpg_seed0", "apf_tight", "apf_spread"}
         assert saved["config"]["policies"][0].endswith(f"_ddpg_n{n}_seed0")
+    # a bad value in the sweep's second job stops it before the first job trains
+    bad = tmp_path / "bad"
+    result = subprocess.run(["bash", str(script), str(bad), *TINY, "experiment.total_frames=256"],
+                            capture_output=True, text=True, timeout=600,
+                            env={**env, "AGENTS": "3,0"})
+    assert result.returncode != 0 and "n_agents=0 must be >= 1" in result.stderr
+    assert not bad.exists()
 
 
 def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
