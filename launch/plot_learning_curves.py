@@ -9,7 +9,7 @@ another scalar of that run (eval_online/F1_arrival_rate: the online actor beside
 import sys
 from pathlib import Path
 
-from flock_torchrl.report import plot_learning_curves
+from flock_torchrl.report import plot_learning_curves, read_scalar
 
 if __name__ == "__main__":
     args = sys.argv[2:]
@@ -21,5 +21,7 @@ if __name__ == "__main__":
     runs = {}
     for label, run in (arg.split("=", 1) for arg in args):
         folder, _, scalar = run.partition("@")
+        if not read_scalar(Path(folder), scalar or metric):
+            sys.exit(f"{label}={run}: {folder} has no logged {scalar or metric}")
         runs[label] = (Path(folder), scalar) if scalar else Path(folder)
     plot_learning_curves(runs, Path(sys.argv[1]), metric)

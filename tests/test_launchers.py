@@ -597,3 +597,14 @@ def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
                         "existing folder")]:
         refused = run_script(script, tmp_path / "no.json", *bad)
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
+
+
+def test_plot_learning_curves_script_names_a_run_without_the_metric(tmp_path):
+    script = Path(__file__).resolve().parents[1] / "launch" / "plot_learning_curves.py"
+    run = Path(__file__).resolve().parents[1] / "results" / "train_r200" / "runs" / "bcddpg_seed0"
+    # (plotting itself: tests/test_evaluate.py) one run that logged the metric, one that did not
+    missing = subprocess.run([sys.executable, str(script), str(tmp_path / "none.png"),
+                              f"seed0={run}", f"gone={tmp_path / 'gone'}"],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode != 0 and "has no logged eval/F1_arrival_rate" in missing.stderr
+    assert not (tmp_path / "none.png").exists()
