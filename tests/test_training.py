@@ -730,7 +730,9 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
                                   "recipes/bcddpg_c256trk_m6_seed1_last.pt",
                                   # fine-tunes whose init_from run is not in the repository
                                   "twin/bcddpg_twin_seed2_best.pt",
-                                  "twin/bcddpg_twin_delay2_seed2_best.pt"])
+                                  "twin/bcddpg_twin_delay2_seed2_best.pt",
+                                  *[f"twin/rates/bcddpg_{v}_seed2_best.pt"
+                                    for v in ("src552k", "twin_intended", "twin_source_rates")]])
 def test_committed_policies_still_load_and_fly(name):
     path = RESULTS / name
     trained = load_trained_policy(path)
