@@ -212,6 +212,7 @@ class TrainConfig:
         for name, value in non_negative.items():
             if value < 0:
                 raise TrainConfigError(f"{name}={value!r} must be >= 0")
+        self._validate_buffer()
         if exp.warmup_frames > exp.total_frames:
             raise TrainConfigError(f"experiment.warmup_frames={exp.warmup_frames} is above "
                                    f"experiment.total_frames={exp.total_frames}: no update "
@@ -291,6 +292,18 @@ class TrainConfig:
         if exp.final_eval and env.kind != "vmas":
             self._validate_final_eval(run_inputs)
         return self
+
+    def _validate_buffer(self) -> None:
+        exp = self.experiment
+        if self.algorithm_class().on_policy:  # each batch's steps replace the buffer's content
+            if exp.buffer_size < exp.frames_per_batch:
+                raise TrainConfigError(f"experiment.buffer_size={exp.buffer_size} is below "
+                                       f"experiment.frames_per_batch={exp.frames_per_batch}: "
+                                       f"{self.algo_name} would drop part of every batch")
+        elif exp.buffer_size < exp.batch_size:
+            raise TrainConfigError(f"experiment.buffer_size={exp.buffer_size} is below "
+                                   f"experiment.batch_size={exp.batch_size}: an update's sample "
+                                   f"would not fit in the buffer")
 
     def _validate_init_from(self) -> None:
         from flock_torchrl.checkpoint import find_checkpoint, read_saved_config
