@@ -6,7 +6,6 @@ import dataclasses
 import importlib.util
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -325,14 +324,12 @@ class TrainConfig:
 
     def _validate_final_eval(self, run_inputs: bool) -> None:
         """The evaluation the run ends with, checked now rather than after training."""
-        from flock_torchrl.evaluate import EvalConfigError, final_eval_config
+        from flock_torchrl.evaluate import EvalConfigError, final_eval_config, names_a_policy
 
         extra = self.ddpg_checkpoint
-        if run_inputs and extra is not None:
-            _, sep, inner = extra.partition("=")
-            path = Path(inner if sep and not Path(extra).expanduser().exists() else extra)
-            if not path.expanduser().exists():
-                raise TrainConfigError(f"ddpg_checkpoint={extra!r}: {path} does not exist")
+        if run_inputs and extra is not None and not names_a_policy(extra):
+            raise TrainConfigError(f"ddpg_checkpoint={extra!r} names no run, checkpoint or "
+                                   f"policy that exists")
         try:
             final_eval_config(self, "policy.pt").validate()
         except EvalConfigError as error:

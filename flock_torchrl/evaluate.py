@@ -105,12 +105,28 @@ class LoadedPolicy:
     neighbour_history: str = "frames"  # the window's kind (envs/history.py)
 
 
+def split_label(spec: str) -> tuple[str | None, str]:
+    """(LABEL, SPEC) of `LABEL=SPEC`; (None, spec) for a spec without a label (a path holding
+    '=' counts as a path)."""
+    label, sep, inner = spec.partition("=")
+    if sep and not Path(spec).expanduser().exists():
+        return label, inner
+    return None, spec
+
+
+def names_a_policy(spec: str) -> bool:
+    """Whether `spec` (without its label) is a registered name, an existing run or policy file,
+    or a `module:factory` path: what `load_policy` accepts, checked without loading it."""
+    inner = split_label(spec)[1]
+    return inner in POLICY_NAMES or Path(inner).expanduser().exists() or ":" in inner
+
+
 def load_policy(spec: str, task: TaskConfig, device: str = "cpu") -> LoadedPolicy:
     """A policy from a registered name, a `package.module:factory` path, or a trained run
     (`policy.pt`, a checkpoint folder or a run folder); `LABEL=SPEC` names it LABEL in the
     results (`<name>_seed<k>` labels are summarized over seeds)."""
-    label, sep, inner = spec.partition("=")
-    if sep and not Path(spec).expanduser().exists():
+    label, inner = split_label(spec)
+    if label is not None:
         if not label or policy_label(label) != label:
             raise EvalConfigError(f"policy {spec!r}: label {label!r} must be letters, digits, "
                                   f"'-', '_' or '.'")
@@ -258,8 +274,7 @@ def final_eval_config(train_cfg, policy: str) -> EvalConfig:
     if train_cfg.ddpg_checkpoint:
         policies.append(train_cfg.ddpg_checkpoint)
     # the protocol flies every M of final_eval_obstacles on its own: no mixed obstacle counts
-    task = {k: v for k, v in train_cfg.env.task.items()
-            if k not in ("crash_on_collision", "n_obstacles_min")}
+    task = {k: v for k, v in train_cfg.env.task.items() if k != "n_obstacles_min"}
     return EvalConfig(policies=policies, n_obstacles=list(exp.final_eval_obstacles),
                       episodes=exp.final_eval_episodes, n_agents=train_cfg.env.n_agents,
                       device=train_cfg.device, threads=train_cfg.threads, task=task)

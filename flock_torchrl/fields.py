@@ -23,8 +23,7 @@ def field_problems(cls: type, values: dict[str, Any], prefix: str = "",
             continue  # unknown keys are the caller's to name
         hint, key = hints[name], f"{prefix}{name}"
         if dataclasses.is_dataclass(hint) and isinstance(value, (dict, hint)):
-            nested = value if isinstance(value, dict) else {
-                f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+            nested = value if isinstance(value, dict) else instance_values(value)
             problems += field_problems(hint, nested, f"{key}.", finite)
         elif not _fits(value, hint, finite):
             problems.append(f"{key}={value!r} must be {_describe(hint, finite)}")

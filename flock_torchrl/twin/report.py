@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
-from flock_torchrl.evaluate import load_policy
+from flock_torchrl.evaluate import load_policy, names_a_policy
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.results import write_json_atomic
@@ -103,7 +103,7 @@ class ReportConfig:
             require(getattr(self, name) >= 1, f"report.{name}={getattr(self, name)!r} must be >= 1")
         for key, policy in [("calibration_policy", self.calibration_policy),
                             *((f"variants[{v.name}].policy", v.policy) for v in self.variants)]:
-            require(policy in POLICY_NAMES or ":" in policy or Path(policy).expanduser().exists(),
+            require(names_a_policy(policy),
                     f"report.{key}={policy!r} is neither a registered controller "
                     f"{list(POLICY_NAMES)}, a module:factory nor an existing run or policy file")
         for v in self.variants:  # every flight's fleet, twin and scale settings, before any
