@@ -18,6 +18,7 @@ task: {}  # any other TaskConfig field, e.g. {crash_on_collision: true, v_min: 0
 scene_obstacles: 8  # the fixed scene drawn for every policy (paper Fig. 7)
 scene_seed: 7  # layout seed of that scene (offset from `seed`)
 save_trajectories: true  # write trajectories/<policy>/M<m> as TensorDict memmaps
+check_only: false  # true: check the settings, load each policy, and exit without flying
 
 hydra:
   run:

@@ -51,6 +51,7 @@ class EvalConfig:
     scene_obstacles: int = 8
     scene_seed: int = 7
     save_trajectories: bool = True
+    check_only: bool = False
 
     def validate(self) -> "EvalConfig":
         check_fields(EvalConfig, instance_values(self), EvalConfigError)
@@ -294,6 +295,13 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     eval_cfg = config_from_hydra(cfg)
+    if eval_cfg.check_only:
+        task = eval_cfg.task_for(eval_cfg.n_obstacles[0])
+        for spec in eval_cfg.policies:  # loaded, as the evaluation would, and dropped
+            load_policy(spec, task, eval_cfg.device)
+        print(f"flock-eval: settings valid ({len(eval_cfg.policies)} policies, "
+              f"M = {eval_cfg.n_obstacles}); check_only=true, nothing flown")
+        return
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     evaluate(eval_cfg, out_dir)
     print(f"flock-eval: report in {out_dir / 'report.md'}")

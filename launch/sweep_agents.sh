@@ -13,6 +13,11 @@ jobs=("seed=${SEEDS:-0,1,2}" "algo=${ALGOS:-bcddpg,ddpg}" "env.n_agents=${agents
       experiment.final_eval=false "hydra.sweep.dir=${out}/runs" "$@")
 # every job's settings first, so that a bad one stops the sweep before any job trains
 flock-train -m "${jobs[@]}" check_only=true "hydra.sweep.dir=$(mktemp -d)" > /dev/null
+for n in ${agents//,/ }; do  # and the evaluations' settings (EVAL), with a preset in place of the policies
+  # shellcheck disable=SC2086
+  flock-eval "policies=[apf_tight]" "n_agents=${n}" ${EVAL:-} check_only=true \
+    "hydra.run.dir=$(mktemp -d)" > /dev/null
+done
 flock-train -m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "${jobs[@]}"
 for n in ${agents//,/ }; do
   policies=$(ls -d "${out}"/runs/*_n"${n}"_seed*/ | sed 's:/$::' | paste -sd, -)

@@ -13,6 +13,9 @@ jobs=("seed=${SEEDS:-0,1,2}" "algo=${ALGOS:-bcddpg}" "env.n_obstacles=${OBSTACLE
       'hydra.sweep.subdir=${hydra.job.num}_${algo.name}_m${env.n_obstacles}_seed${seed}' "$@")
 # every job's settings first, so that a bad one stops the sweep before any job trains
 flock-train -m "${jobs[@]}" check_only=true "hydra.sweep.dir=$(mktemp -d)" > /dev/null
+# shellcheck disable=SC2086
+flock-eval "policies=[apf_tight]" ${EVAL:-} check_only=true "hydra.run.dir=$(mktemp -d)" \
+  > /dev/null  # and the evaluation's settings (EVAL), with a preset in place of the policies
 flock-train -m hydra/launcher=parallel "hydra.launcher.n_jobs=${JOBS:-2}" "${jobs[@]}"
 policies=$(ls -d "${out}"/runs/*_m*_seed*/ | sed 's:/$::' | paste -sd, -)
 # shellcheck disable=SC2086

@@ -104,6 +104,21 @@ def test_flock_eval_command_runs_end_to_end(tmp_path):
     assert (out / "metrics.json").exists() and (out / "report.md").exists()
 
 
+def test_flock_eval_check_only_loads_the_policies_and_flies_nothing(tmp_path):
+    def check(*overrides):
+        return subprocess.run([sys.executable, "-m", "flock_torchrl.evaluate", *overrides,
+                               "check_only=true", f"hydra.run.dir={tmp_path / 'run'}"],
+                              capture_output=True, text=True, timeout=300)
+
+    result = check("policies=[apf_tight,olfati_saber]", "n_obstacles=[6]")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "settings valid (2 policies" in result.stdout
+    assert not (tmp_path / "run" / "metrics.json").exists()
+    missing = tmp_path / "no_such_run"
+    result = check(f"policies=[apf_tight,{missing}]")
+    assert result.returncode != 0 and str(missing) in result.stderr
+
+
 def test_policies_under_several_seeds_are_summarized_over_seeds():
     from flock_torchrl.results import over_seeds
 

@@ -97,6 +97,12 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
                             env={**env, "AGENTS": "3,0"})
     assert result.returncode != 0 and "n_agents=0 must be >= 1" in result.stderr
     assert not bad.exists()
+    # and a bad evaluation setting, before any job trains too
+    result = subprocess.run(["bash", str(script), str(bad), *TINY, "experiment.total_frames=256"],
+                            capture_output=True, text=True, timeout=600,
+                            env={**env, "EVAL": "episodes=0"})
+    assert result.returncode != 0 and "episodes=0 must be >= 1" in result.stderr
+    assert not bad.exists()
 
 
 def test_collision_causes_script_splits_the_crashes_of_f3(tmp_path):
