@@ -2,8 +2,11 @@
 defaults:
   - env: flocking  # the training task
   - algo: bcddpg  # bcddpg | ddpg | a user's algorithm (its _target_ class)
-  - experiment: default  # default | quick | paper | ppo | m8_averaged | m6_penalty | m6_margin | m6_margin_rule | m6_averaged_margin_rule
+  - experiment: default  # default | quick | r200 | paper | ppo | m8_averaged | m6_penalty | m6_margin | m6_margin_rule | m6_averaged_margin_rule
   - logger: csv  # csv | tensorboard | wandb
+  # the tuned settings of ${experiment} for this algo and env, where conf/recipe has them
+  # (experiment=default or quick with algo=bcddpg or ddpg on env=flocking; r200: none)
+  - optional recipe: ${experiment}_${algo}_${env}
   - _self_
 
 seed: 0  # seeds torch and the env's layouts; must stay below 1000000 (evaluation seeds)

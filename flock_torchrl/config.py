@@ -338,12 +338,11 @@ class TrainConfig:
 
     def _validate_restarts(self) -> None:
         exp = self.experiment
-        limit = exp.restart_without_onset_frames
-        if not 1 <= limit < exp.total_frames:
+        limit = exp.restart_without_onset_frames  # at or past total_frames: never restarts
+        if limit < 1:
             raise TrainConfigError(f"experiment.restart_without_onset_frames={limit!r} must be "
-                                   f">= 1 and below experiment.total_frames={exp.total_frames}, "
-                                   f"or null")
-        if limit < exp.eval_every_frames:
+                                   f">= 1 or null")
+        if limit < min(exp.eval_every_frames, exp.total_frames):
             raise TrainConfigError(f"experiment.restart_without_onset_frames={limit} comes before "
                                    f"the first periodic evaluation (experiment.eval_every_frames="
                                    f"{exp.eval_every_frames}), which is what sees an onset")
@@ -357,7 +356,8 @@ class TrainConfig:
         if last_seed >= TRAINING_SEED_LIMIT:
             raise TrainConfigError(f"experiment.max_restarts={exp.max_restarts!r} with seed="
                                    f"{self.seed}: attempt {exp.max_restarts} would train with "
-                                   f"seed {last_seed}, not below {TRAINING_SEED_LIMIT}")
+                                   f"seed {last_seed}, not below {TRAINING_SEED_LIMIT} (experiment."
+                                   f"restart_without_onset_frames=null restarts never)")
         if self.env.kind == "vmas":
             raise TrainConfigError(f"experiment.restart_without_onset_frames={limit} watches the "
                                    f"flocking task's F1; env.kind=vmas has none")

@@ -1,3 +1,4 @@
+import dataclasses
 import importlib.util
 import json
 import math
@@ -115,6 +116,35 @@ def test_rule_presets_equal_the_fresh_seed_test_s_commands(preset, spelled_out):
     assert from_preset.env.collision_margin == 0.005 and from_preset.env.n_obstacles == 6
 
 
+@pytest.mark.parametrize("algo, preset", [("bcddpg", "m6_margin_rule"),
+                                          ("ddpg", "m6_averaged_margin_rule")])
+def test_the_main_job_trains_the_fresh_seed_test_s_recipe(algo, preset):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        def composed(*overrides):
+            return train_config_from_hydra(compose("config", overrides=[f"algo={algo}",
+                                                                         *overrides]))
+        main, tested, r200 = composed(), composed(f"experiment={preset}"), composed("experiment=r200")
+        quick, paper = composed("experiment=quick"), composed("experiment=paper")
+    assert main == tested
+    assert (quick.algo, quick.env) == (main.algo, main.env)
+    assert quick.experiment.restart_without_onset_frames == 610000  # past quick's 40k frames
+    assert r200.experiment == dataclasses.replace(main.experiment,
+                                                  restart_without_onset_frames=None)
+    assert (r200.env.collision_margin, r200.algo["policy_average_tau"]) == (0.0, 0.0)
+    assert r200.algo["network"]["coupler_widths"] == [128, 128]
+    assert (paper.env.collision_margin, paper.algo["action_penalty_free"]) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("overrides", [["algo=td3"], ["algo=maddpg"],
+                                       ["algo=ddpg", "algo.actor=mlp", "env=vmas_navigation"]])
+def test_other_algorithms_and_envs_get_no_recipe(overrides):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        default = train_config_from_hydra(compose("config", overrides=overrides))
+        r200 = train_config_from_hydra(compose("config", overrides=[*overrides,
+                                                                    "experiment=r200"]))
+    assert default == r200 and default.experiment.restart_without_onset_frames is None
+
+
 def test_paper_preset_uses_table_one():
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = train_config_from_hydra(compose("config", overrides=["experiment=paper"]))
@@ -141,14 +171,14 @@ def test_paper_preset_uses_table_one():
     ("env=vmas_navigation algo.actor=mlp experiment.stop_without_arrival_frames=10",
      "counts the arrivals of env.kind=flocking only, not 'vmas'"),
     ("experiment.restart_without_onset_frames=0", "restart_without_onset_frames=0 must be"),
-    ("experiment.restart_without_onset_frames=1024",
-     "restart_without_onset_frames=1024 must be >= 1 and below experiment.total_frames=1024"),
     ("experiment.restart_without_onset_frames=256",
      "restart_without_onset_frames=256 comes before the first periodic evaluation"),
     ("experiment.restart_without_onset_frames=512 experiment.onset_f1=0", "onset_f1=0.0"),
     ("experiment.restart_without_onset_frames=512 experiment.max_restarts=0", "max_restarts=0"),
     ("seed=950000 experiment.restart_without_onset_frames=512",
      "attempt 1 would train with seed 1050000, not below 1000000"),
+    ("seed=950000", "attempt 1 would train with seed 1050000, not below 1000000 .experiment."
+                    "restart_without_onset_frames=null restarts never"),
     ("env=vmas_navigation algo.actor=mlp experiment.restart_without_onset_frames=512",
      "watches the flocking task's F1; env.kind=vmas has none"),
     ("experiment.select_best_max_f7=0", "select_best_max_f7=0.0 must be a finite distance"),
@@ -204,7 +234,9 @@ def test_bad_training_settings_are_named(override, named):
 
 
 # ---------------------------------------------------------------- learning
-EASY = ["env.n_agents=1", "env.n_obstacles=0", "env.num_envs=32",
+# the settings without the main job's recipe: its weight-averaged actor (tau 0.001) moves too
+# little in 20k frames to fly what the actor learned
+EASY = ["experiment=r200", "env.n_agents=1", "env.n_obstacles=0", "env.num_envs=32",
         "+env.task.start_target_distance_min=0.5", "+env.task.start_target_distance_max=0.6",
         "+env.task.max_steps=60", "experiment.total_frames=20000",
         "experiment.frames_per_batch=512", "experiment.warmup_frames=1024",
@@ -247,8 +279,8 @@ def test_tiny_training_writes_logs_checkpoints_and_policy(algo, tmp_path):
 
 def _trained_preactivations(tmp_path, *overrides):
     """A tiny trained run's algorithm, a replay sample and its actor's pre-tanh actions."""
-    experiment = Experiment(train_config(*overrides), tmp_path)
-    experiment.train()
+    experiment = Experiment(train_config("algo.proposal_penalty=0.0", *overrides), tmp_path)
+    experiment.train()  # without the proposals' penalty: the action's alone
     algorithm = experiment.algorithm
     torch.manual_seed(0)
     sample = experiment.buffer.sample(64)
@@ -501,7 +533,8 @@ def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):
 
 
 def test_restarts_stop_at_max_restarts(tmp_path):
-    """Attempt 1 reaches no onset either by its own 256th frame; max_restarts=1 keeps it."""
+    """Attempt 1 reaches no onset either by its own 256th frame; max_restarts=1 keeps it. The
+    budget's last frame starts no attempt."""
     restarts = ["algo=ddpg",  # the loop restarts every algorithm alike
                 "experiment.restart_without_onset_frames=256", "experiment.onset_f1=1.0",
                 "experiment.eval_every_frames=128"]
@@ -510,6 +543,9 @@ def test_restarts_stop_at_max_restarts(tmp_path):
     cfg = train_config(*restarts, "experiment.max_restarts=3")
     stats = Experiment(cfg, tmp_path / "three").train()
     assert stats["restarts"] == 3 and stats["attempt_start_frames"] == 768
+    cfg = train_config(*restarts, "experiment.max_restarts=5")  # none with no frames left
+    stats = Experiment(cfg, tmp_path / "five").train()
+    assert stats["restarts"] == 3 and stats["frames"] == 1024
 
 
 def test_sigkill_while_writing_a_checkpoint_keeps_the_previous_one(tmp_path):
@@ -579,8 +615,8 @@ def test_collision_margin_trains_and_validates_wider_and_evaluates_the_task(tmp_
                        "experiment.final_eval=true", "experiment.final_eval_episodes=2",
                        "experiment.final_eval_obstacles=[3]", "experiment.final_eval_compare=[]")
     # the same task as the overrides the margin study trained with (docs/training.md)
-    assert cfg.env.training_task() == train_config("+env.task.d1=0.025",
-                                                   "+env.task.d3=0.025").env.training_task()
+    assert cfg.env.training_task() == train_config("+env.task.d1=0.025", "+env.task.d3=0.025",
+                                                   "env.collision_margin=0.0").env.training_task()
     # what the launch scripts and the twin read as the actor's task keeps the task's distances
     assert (cfg.env.task_config().d1, cfg.env.task_config().d3) == (0.02, 0.02)
     experiment = Experiment(cfg, tmp_path / "probe")

@@ -1,4 +1,7 @@
 # The default experiment: BCDDPG on N = 6, M = 6 within a 40-minute budget on 2 CPU cores.
+# For BCDDPG and DDPG on env=flocking, conf/config.yaml adds the recipe of conf/recipe/ (a
+# collision margin, the restart rule, a weight-averaged actor, ...); experiment=r200 is
+# this file without it.
 total_frames: 2000000  # env frames (one frame: one step of one episode of N UAVs)
 max_wall_minutes: 40  # training stops here at the latest (periodic evaluations included)
 stop_after_frames: null  # end this invocation earlier; resume continues the same run

@@ -1,0 +1,16 @@
+# @package _global_
+# The default experiment's BCDDPG recipe on the flocking task, selected by conf/config.yaml's
+# `recipe` entry for experiment=default (or quick), algo=bcddpg, env=flocking. The same settings
+# as experiment=m6_margin_rule, the recipe of the fresh-seed test (results/recipes/
+# prereg_rule_fresh.md; docs/training.md, "The restart rule on fresh seeds"). experiment=r200 is
+# the default experiment without them.
+env:
+  collision_margin: 0.005  # train 0.005 before the task collides
+experiment:
+  restart_without_onset_frames: 610000  # a new attempt for a run that has not started learning
+algo:
+  action_penalty_free: 2.0  # the action penalty spares |pre-tanh action| <= 2
+  policy_average_tau: 0.001  # the deployed actor: a weight average of the online actor
+  proposal_penalty: 0.01  # keeps the sub-actors' proposals off tanh's flat tails
+  network:
+    coupler_widths: [256, 256]
