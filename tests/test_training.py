@@ -712,7 +712,8 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
     assert not (run_dir / "eval").exists()  # an interrupted run is not evaluated
     # a resume continues the saved config: a setting it would ignore is an error, before any work
     refused = subprocess.run([sys.executable, "-m", "flock_torchrl.train", f"resume={run_dir}",
-                              "experiment.total_frames=2048", "threads=1"],
+                              "experiment.total_frames=2048", "threads=1",
+                              f"hydra.run.dir={tmp_path / 'refused'}"],  # not the repo's outputs/
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0
     assert "['experiment.total_frames=2048'] would be ignored" in refused.stderr
