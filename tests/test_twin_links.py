@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 
@@ -167,6 +169,21 @@ def test_impairment_is_seeded():
 def test_bad_link_settings_are_rejected_by_name(kwargs, message):
     with pytest.raises(TwinConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         LinkConfig(**kwargs)
+
+
+def test_a_bad_link_setting_is_named_by_its_key_and_ends_the_command_without_a_traceback():
+    from flock_torchrl.twin.config import build
+    from flock_torchrl.twin.harness import FlightConfig
+
+    with pytest.raises(TwinConfigError, match=r"^uplink\.loss=2 must be a probability"):
+        build(FlightConfig, {"uplink": {"loss": 2}})
+    with pytest.raises(TwinConfigError, match=r"^downlink\.jitter_s=-1 must be"):
+        build(LinksConfig, {"downlink": {"jitter_s": -1}})
+    result = subprocess.run([sys.executable, "-m", "flock_torchrl.twin.links",
+                             "downlink.jitter_s=-1"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert "links.py: error: downlink.jitter_s=-1 must be" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_corrupted_and_truncated_datagrams_are_delivered_damaged(bench_factory):

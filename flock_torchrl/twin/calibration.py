@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from flock_torchrl.twin.config import reports_config_errors
+
 MIN_ALPHA = 1e-3
 
 
@@ -183,6 +185,7 @@ def read_record(path: str | Path) -> tuple[dict[int, list[Sample]], dict[int, Co
     return samples, logs, dt
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="fit the digital model's velocity lag")
     parser.add_argument("record", help="telemetry.jsonl of a twin run")

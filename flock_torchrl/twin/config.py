@@ -9,9 +9,12 @@ with a message that names it. Unknown keys are errors too.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
+import sys
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Callable, TypeVar
 
 import yaml
 
@@ -19,6 +22,7 @@ from flock_torchrl.fields import check_fields
 from flock_torchrl.twin.scale import TwinConfigError
 
 T = TypeVar("T")
+R = TypeVar("R")
 
 
 def parse_overrides(overrides: list[str]) -> dict[str, Any]:
@@ -67,6 +71,8 @@ def build(cls: type[T], values: dict[str, Any], prefix: str = "") -> T:
             kwargs[name] = value
     check_fields(cls, {k: v for k, v in values.items() if not dataclasses.is_dataclass(hints[k])},
                  TwinConfigError, prefix)
+    if prefix and "config_key" in inspect.signature(cls).parameters:
+        kwargs["config_key"] = prefix[:-1]  # errors in its own validation name its key
     try:
         return cls(**kwargs)
     except TypeError as error:
@@ -113,3 +119,16 @@ def run_until_stopped(process, ports_key: str) -> dict:
     signal.signal(signal.SIGINT, stop)
     print(json.dumps({ports_key: process.ports}), flush=True)
     return process.run()
+
+
+def reports_config_errors(main: Callable[..., R]) -> Callable[..., R]:
+    """`main` of a twin command, with a `TwinConfigError` printed as one `<prog>: error: ...`
+    line and exit status 2, as argparse ends on a bad flag, instead of a traceback."""
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except TwinConfigError as error:
+            print(f"{Path(sys.argv[0]).name}: error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None
+    return wrapped

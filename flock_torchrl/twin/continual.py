@@ -39,6 +39,7 @@ from flock_torchrl.checkpoint import (
 )
 from flock_torchrl.config import train_config_from_hydra
 from flock_torchrl.task import TaskConfig
+from flock_torchrl.twin.config import reports_config_errors
 from flock_torchrl.twin.scale import TwinConfigError, require
 
 
@@ -253,6 +254,7 @@ def save_learner_state(run: str | Path, out: str | Path) -> Path:
     return out
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="save a training run's learner state (no "
                                      "replay buffer) for the twin's continual update")

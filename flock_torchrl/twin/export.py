@@ -40,6 +40,7 @@ from flock_torchrl.envs.history import NEIGHBOUR_HISTORY
 from flock_torchrl.models.bcddpg import WindowLSTM
 from flock_torchrl.models.egocentric import EgocentricObservation
 from flock_torchrl.results import write_json_atomic
+from flock_torchrl.twin.config import reports_config_errors
 
 TORCHSCRIPT_FILE, ONNX_FILE, MANIFEST_FILE = "actor.ts", "actor.onnx", "export.json"
 ACTION = "action"
@@ -353,6 +354,7 @@ def load_exported(out_dir: str | Path, runtime: str = "torchscript", threads: in
     return run
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m flock_torchrl.twin.export",
                                      description=__doc__.splitlines()[0])

@@ -56,7 +56,7 @@ from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import STATE_KEYS, layouts_td
 from flock_torchrl.task import TaskConfig
-from flock_torchrl.twin.config import config_from_cli, run_until_stopped
+from flock_torchrl.twin.config import config_from_cli, reports_config_errors, run_until_stopped
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.onboard import OnboardPilot, load_onboard_actor
 from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, PX4_HOLD, PX4_MAIN_MODE_AUTO,
@@ -573,6 +573,7 @@ class Fleet:
         self.events.close()
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     cfg = config_from_cli(FleetConfig, "flock-fleet", __doc__.splitlines()[0], "fleet.yaml", argv)
     torch.set_num_threads(1)

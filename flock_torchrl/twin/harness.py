@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from flock_torchrl.results import write_json_atomic
-from flock_torchrl.twin.config import build, load_config, merge, parse_overrides
+from flock_torchrl.twin.config import (build, load_config, merge, parse_overrides,
+                                       reports_config_errors)
 from flock_torchrl.twin.links import LinkConfig, LinkRelays, LinksConfig
 from flock_torchrl.twin.scale import TwinConfigError, require
 
@@ -141,6 +142,7 @@ def _read(path: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="one flight of fleet and twin over loopback")
     parser.add_argument("--out", required=True, help="output folder")
@@ -158,7 +160,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except TwinConfigError as error:
-        raise SystemExit(f"error: {error}")
+    main()

@@ -31,12 +31,12 @@ import selectors
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from typing import Any
 
 import numpy as np
 
-from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.config import load_config, reports_config_errors
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.scale import require
 
@@ -68,9 +68,10 @@ class LinkConfig:
     truncate: float = 0.0  # probability a delivered datagram is cut to a random shorter length
     outages: list[list[float]] = field(default_factory=list)  # [start_s, end_s): drop all
     loss_windows: list[list[float]] = field(default_factory=list)  # [start_s, end_s, p]
+    config_key: InitVar[str] = "link"  # how errors name it (twin.config.build: its key)
 
-    def __post_init__(self) -> None:
-        self.validate()
+    def __post_init__(self, config_key: str) -> None:
+        self.validate(config_key)
 
     def validate(self, prefix: str = "link") -> None:
         for name in ("latency_s", "jitter_s", "reorder_delay_s"):
@@ -367,6 +368,7 @@ def _udp_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="impaired UDP relays between fleet and twin")
     parser.add_argument("--config", default=None, help="YAML file (conf/twin/links.yaml)")

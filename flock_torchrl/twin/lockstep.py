@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from flock_torchrl.results import write_json_atomic
-from flock_torchrl.twin.config import build, merge, parse_overrides
+from flock_torchrl.twin.config import build, merge, parse_overrides, reports_config_errors
 from flock_torchrl.twin.fleet import Fleet, FleetConfig
 from flock_torchrl.twin.links import LinkConfig, LinkQueue, LinksConfig
 from flock_torchrl.twin.scale import TwinConfigError, require
@@ -131,6 +131,7 @@ def fly(flight: LockstepFlight, learner=None) -> dict[str, Any]:
             "trajectory": trajectory, "twin_server": twin, "fleet_pilots": fleet.pilots}
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=None, help="write flight.json here")

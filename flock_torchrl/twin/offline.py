@@ -28,6 +28,7 @@ from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import STATE_KEYS, fly_episodes, layouts_td
 from flock_torchrl.task import TaskConfig
+from flock_torchrl.twin.config import reports_config_errors
 from flock_torchrl.twin.scale import TwinScale
 from flock_torchrl.twin.vehicle import Multicopter, VehicleConfig
 
@@ -122,6 +123,7 @@ def compare(policy_name: str, layouts: int, seed: int, scale: TwinScale,
                                         for t in vehicle_trajs]}}
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="apf_spread")

@@ -36,7 +36,7 @@ from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
 from flock_torchrl.twin.calibration import calibrate
-from flock_torchrl.twin.config import load_config
+from flock_torchrl.twin.config import load_config, reports_config_errors
 from flock_torchrl.twin.links import LinkConfig
 from flock_torchrl.twin.lockstep import LockstepFlight, fly
 from flock_torchrl.twin.scale import TwinConfigError, require
@@ -350,6 +350,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=None, help="YAML, e.g. conf/twin/report.yaml")

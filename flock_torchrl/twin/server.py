@@ -48,7 +48,7 @@ from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.twin.calibration import CommandLog, Sample, calibrate, predict
-from flock_torchrl.twin.config import config_from_cli, run_until_stopped
+from flock_torchrl.twin.config import config_from_cli, reports_config_errors, run_until_stopped
 from flock_torchrl.twin.continual import ContinualConfig, ContinualLearner
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
 from flock_torchrl.twin.events import EventLog
@@ -674,6 +674,7 @@ class TwinServer:
         return summary
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     cfg = config_from_cli(TwinConfig, "flock-twin", __doc__.splitlines()[0], "twin.yaml", argv)
     torch.set_num_threads(1)

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from flock_torchrl.twin.config import reports_config_errors
 from flock_torchrl.twin.scale import TwinConfigError, finite_positive, require
 
 VEHICLE_MODELS = ("crazyflie", "hummingbird")
@@ -143,6 +144,7 @@ def step_response(cfg: VehicleConfig, speed_mps: float = 1.5, duration_s: float 
             "cpu_s_per_sim_s": cpu / duration_s}
 
 
+@reports_config_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="step response of the fleet's multirotor")
     parser.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0, 200.0])
