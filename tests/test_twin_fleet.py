@@ -160,6 +160,10 @@ def test_rotorpy_tracks_a_velocity_step_at_the_default_rate():
     ("not_a_key=1", "not_a_key"),
     ("noise_seed=abc", "noise_seed='abc' must be an integer"),
     ("vehicle.physics_rate_hz=fast", "vehicle.physics_rate_hz='fast' must be"),
+    ("twin_host=bad..host", "twin_host='bad..host' does not resolve"),  # UDP would drop silently
+    ("host=bad..host", "fleet.host='bad..host' does not resolve"),
+    (f"out_dir={__file__}/run", "out_dir=.*test_twin_fleet.py' is a file, not a folder"),
+    (f"out_dir={__file__}", "out_dir=.* is a file, not a folder"),
 ])
 def test_bad_fleet_settings_are_rejected_by_name(override, message):
     with pytest.raises(TwinConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):

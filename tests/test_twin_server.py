@@ -6,6 +6,7 @@ import math
 import socket
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +154,9 @@ def test_estimate_follows_the_reported_motion(scripted_fleet):
     ("estimator.accel_std=-1", "accel_std=-1"),
     ("ports=[1, 2]", r"ports=\[1, 2\]"),
     ("layout_seed=abc", "layout_seed='abc' must be an integer"),
+    ("host=bad..host", "twin.host='bad..host' does not resolve"),
+    (f"ready_file={Path(__file__).parent}", "ready_file=.* is a folder, not a file"),
+    (f"out_dir={__file__}/run", "out_dir=.* is a file, not a folder"),
 ])
 def test_bad_twin_settings_are_rejected_by_name(override, message):
     with pytest.raises(TwinConfigError, match=message):

@@ -64,7 +64,8 @@ from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, PX4_HOLD, PX4_MAIN
                                          PX4_SUB_MODE_AUTO_LOITER, TWIN_COMPONENT,
                                          UAV_COMPONENT, Encoder, decode_datagram, mavlink,
                                          setpoint_problem)
-from flock_torchrl.twin.scale import TwinScale, enu_to_ned, finite_positive, require
+from flock_torchrl.twin.scale import (TwinScale, enu_to_ned, finite_positive, require,
+                                      resolvable_host, writable_path)
 from flock_torchrl.twin.vehicle import Multicopter, VehicleConfig
 
 MAX_DATAGRAM = 65535
@@ -153,6 +154,9 @@ class FleetConfig:
                 f"fleet.autopilot={self.autopilot!r} must be one of {AUTOPILOTS}")
         require(self.autopilot == "follow" or self.onboard_policy is None,
                 f"fleet.autopilot={self.autopilot!r}: onboard mode flies with autopilot follow")
+        resolvable_host("fleet.host", self.host)
+        resolvable_host("fleet.twin_host", self.twin_host)
+        writable_path("fleet.out_dir", self.out_dir, folder=True)
 
     def task(self) -> TaskConfig:
         return TaskConfig().replace(n_agents=self.n_agents, n_obstacles=self.n_obstacles,

@@ -38,7 +38,7 @@ import numpy as np
 
 from flock_torchrl.twin.config import load_config, reports_config_errors
 from flock_torchrl.twin.events import EventLog
-from flock_torchrl.twin.scale import require
+from flock_torchrl.twin.scale import require, resolvable_host, writable_path
 
 MAX_DATAGRAM = 65535
 DIRECTIONS = ("uplink", "downlink")  # fleet -> twin, twin -> fleet
@@ -181,6 +181,9 @@ class LinksConfig:
         require(isinstance(self.seed, int), f"links.seed={self.seed!r} must be an int")
         self.uplink.validate("links.uplink")
         self.downlink.validate("links.downlink")
+        resolvable_host("links.listen_host", self.listen_host)
+        resolvable_host("links.twin_host", self.twin_host)
+        writable_path("links.events_path", self.events_path, folder=False)
 
 
 class DirectionStats:

@@ -16,7 +16,10 @@ Arrays are numpy, last dimension the components.
 from __future__ import annotations
 
 import math
+import os
+import socket
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +36,35 @@ def require(condition: bool, message: str) -> None:
 def finite_positive(name: str, value: float) -> None:
     require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
             f"{name}={value!r} must be a finite number > 0")
+
+
+def resolvable_host(name: str, host: str) -> None:
+    """A host the UDP sockets can use; a name that does not resolve would fail every datagram,
+    which UDP drops without a word."""
+    require(isinstance(host, str) and host != "", f"{name}={host!r} must be a host name or an "
+                                                  f"IPv4 address")
+    try:
+        socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as error:
+        raise TwinConfigError(f"{name}={host!r} does not resolve to an IPv4 address "
+                              f"({error})") from None
+
+
+def writable_path(name: str, path: str | None, folder: bool) -> None:
+    """`path` (null: none) can be written when the run gets to it: a folder (`folder`) or a file
+    where it exists, below a writable folder where it does not yet."""
+    if path is None:
+        return
+    require(isinstance(path, str) and path != "", f"{name}={path!r} must be a path or null")
+    target = Path(path).expanduser()
+    if target.exists():
+        require(target.is_dir() == folder, f"{name}={path!r} is a "
+                f"{'file' if folder else 'folder'}, not a {'folder' if folder else 'file'}")
+    parent = target if folder and target.exists() else target.parent
+    while not parent.exists():
+        parent = parent.parent
+    require(parent.is_dir(), f"{name}={path!r}: {str(parent)!r} is a file, not a folder")
+    require(os.access(parent, os.W_OK), f"{name}={path!r}: {str(parent)!r} is not writable")
 
 
 @dataclass

@@ -54,7 +54,8 @@ from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
 from flock_torchrl.twin.events import EventLog
 from flock_torchrl.twin.protocol import (MAV_STATE_TO_STATUS, PX4_OFFBOARD, TWIN_COMPONENT,
                                          Encoder, decode_datagram, mavlink)
-from flock_torchrl.twin.scale import TwinScale, finite_positive, require
+from flock_torchrl.twin.scale import (TwinScale, finite_positive, require, resolvable_host,
+                                      writable_path)
 
 MODES = ("central", "monitor", "onboard")
 MAX_DATAGRAM = 65535
@@ -140,6 +141,9 @@ class TwinConfig:
                 f"twin.predict_with_model={self.predict_with_model!r} must be true or false")
         require(isinstance(self.desync_samples, int) and self.desync_samples >= 1,
                 f"twin.desync_samples={self.desync_samples!r} must be an int >= 1")
+        resolvable_host("twin.host", self.host)
+        writable_path("twin.out_dir", self.out_dir, folder=True)
+        writable_path("twin.ready_file", self.ready_file, folder=False)
 
     def task(self) -> TaskConfig:
         return TaskConfig().replace(n_agents=self.n_agents, n_obstacles=self.n_obstacles,
