@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from hydra import compose, initialize_config_dir
 
 from flock_torchrl import CONF_DIR
@@ -85,6 +86,10 @@ def test_flock_size_sweep_script_trains_and_evaluates_each_n(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     runs = sorted(p.name for p in (out / "runs").iterdir() if (p / "policy.pt").exists())
     assert runs == ["0_ddpg_n3_seed0", "1_ddpg_n4_seed0"]
+    for run in runs:  # each job of the sweep composed the main job's DDPG recipe
+        saved = yaml.safe_load((out / "runs" / run / ".hydra" / "config.yaml").read_text())
+        assert saved["algo"]["policy_average_tau"] == 0.001
+        assert saved["env"]["collision_margin"] == 0.005
     for n in (3, 4):
         saved = json.loads((out / f"eval_n{n}" / "metrics.json").read_text())
         assert saved["config"]["n_agents"] == n
