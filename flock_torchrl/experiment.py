@@ -187,7 +187,8 @@ class Experiment:
         exp, counters = self.cfg.experiment, self.counters
         limit = exp.restart_without_onset_frames
         if limit is None or counters["attempt_onset"] or self.attempt_frames() < limit \
-                or counters["restarts"] >= exp.max_restarts or counters["frames"] >= exp.total_frames:
+                or counters["restarts"] >= exp.max_restarts \
+                or counters["frames"] >= exp.total_frames:  # no frames left for an attempt
             return False
         restarts = counters["restarts"] + 1
         tqdm.write(f"flock-train: no evaluation reached F1 >= {exp.onset_f1} in "
