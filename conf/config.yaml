@@ -19,7 +19,8 @@ check_only: false  # true: check the settings (of every job, with -m) and exit w
 
 hydra:
   run:
-    dir: outputs/train/${algo.name}/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}
+    # a resume's own record goes inside the run it continues: <run>/resumes/<time>
+    dir: ${resume_record_dir:${resume},outputs/train/${algo.name}/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}}
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${algo.name}_n${env.n_agents}_seed${seed}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import importlib.util
 import math
 from dataclasses import dataclass, field
@@ -448,3 +449,21 @@ def resumed_config(saved: dict[str, Any], requested: TrainConfig) -> TrainConfig
         setattr(target, leaf, getattr(source, leaf))
     config.resume = requested.resume
     return config.validate()
+
+
+def resume_record_dir(resume: str | None, default: str) -> str:
+    """flock-train's `hydra.run.dir`: `default` for a new run; for a resume, a folder inside the
+    run it continues (`<run>/resumes/<time>`), where Hydra keeps that invocation's config and
+    log, rather than an empty dated folder beside the runs."""
+    if not resume:
+        return default
+    from flock_torchrl.checkpoint import find_checkpoint
+
+    try:
+        run_dir = find_checkpoint(resume).parent.parent
+    except FileNotFoundError:  # the resume's own check names it
+        return default
+    return str(run_dir / "resumes" / datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S"))
+
+
+OmegaConf.register_new_resolver("resume_record_dir", resume_record_dir, replace=True)

@@ -718,6 +718,15 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
     assert refused.returncode != 0
     assert "['experiment.total_frames=2048'] would be ignored" in refused.stderr
     assert find_checkpoint(run_dir) == latest
+    # a resume keeps its Hydra record inside the run, not in a new folder beside it
+    resumed = subprocess.run([sys.executable, "-m", "flock_torchrl.train", f"resume={run_dir}",
+                              f"experiment.stop_after_frames={frames + 128}", "threads=1"],
+                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert find_checkpoint(run_dir).name == f"checkpoint-{frames + 128:012d}"
+    assert not (tmp_path / "outputs").exists()
+    (record,) = (run_dir / "resumes").iterdir()
+    assert f"resume={run_dir}" in (record / ".hydra" / "overrides.yaml").read_text()
 
 
 def test_sigint_stops_a_sweep_instead_of_going_on_to_its_next_job(tmp_path):
