@@ -122,6 +122,11 @@ def find_checkpoint(path: str | Path) -> Path:
     return latest
 
 
+def run_folder(path: str | Path) -> Path:
+    """The run folder of `path`'s checkpoint (`path`: a checkpoint or a run folder)."""
+    return find_checkpoint(path).parent.parent
+
+
 def read_saved_config(path: str | Path) -> dict[str, Any]:
     """The resolved config a checkpoint was written with (without loading the rest)."""
     ck = Checkpoint(config={})

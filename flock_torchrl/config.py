@@ -457,10 +457,10 @@ def resume_record_dir(resume: str | None, default: str) -> str:
     log, rather than an empty dated folder beside the runs."""
     if not resume:
         return default
-    from flock_torchrl.checkpoint import find_checkpoint
+    from flock_torchrl.checkpoint import run_folder
 
     try:
-        run_dir = find_checkpoint(resume).parent.parent
+        run_dir = run_folder(resume)
     except FileNotFoundError:  # the resume's own check names it
         return default
     return str(run_dir / "resumes" / datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S"))

@@ -196,6 +196,12 @@ def unique_labels(policies: list[LoadedPolicy]) -> dict[str, LoadedPolicy]:
     return out
 
 
+def load_policies(cfg: EvalConfig) -> dict[str, LoadedPolicy]:
+    """Every policy of `cfg`, by its unique label."""
+    task = cfg.task_for(cfg.n_obstacles[0])
+    return unique_labels([load_policy(spec, task, cfg.device) for spec in cfg.policies])
+
+
 def evaluation_env(num_envs: int, task: TaskConfig, policy: LoadedPolicy, device: str):
     """FlockingEnv with the neighbour-history window the policy reads."""
     return with_neighbour_history(FlockingEnv(num_envs=num_envs, device=device, task=task),
@@ -211,8 +217,7 @@ def evaluate(cfg: EvalConfig, out_dir: Path) -> dict:
     cfg.validate()
     torch.set_num_threads(cfg.threads)
     tasks = {m: cfg.task_for(m) for m in cfg.n_obstacles}
-    policies = unique_labels([load_policy(spec, tasks[cfg.n_obstacles[0]], cfg.device)
-                              for spec in cfg.policies])
+    policies = load_policies(cfg)
     chunks = [(start, min(cfg.batch_size, cfg.episodes - start))
               for start in range(0, cfg.episodes, cfg.batch_size)]
     results: dict[str, dict[str, dict]] = {label: {} for label in policies}
@@ -296,9 +301,7 @@ def main(cfg: DictConfig) -> None:
 
     eval_cfg = config_from_hydra(cfg)
     if eval_cfg.check_only:
-        task = eval_cfg.task_for(eval_cfg.n_obstacles[0])
-        for spec in eval_cfg.policies:  # loaded, as the evaluation would, and dropped
-            load_policy(spec, task, eval_cfg.device)
+        load_policies(eval_cfg)  # as the evaluation loads them, then dropped
         print(f"flock-eval: settings valid ({len(eval_cfg.policies)} policies, "
               f"M = {eval_cfg.n_obstacles}); check_only=true, nothing flown")
         return

@@ -9,7 +9,8 @@ import hydra
 from omegaconf import DictConfig
 
 from flock_torchrl import CONF_DIR
-from flock_torchrl.checkpoint import find_checkpoint, init_networks, read_saved_config, restore
+from flock_torchrl.checkpoint import (find_checkpoint, init_networks, read_saved_config, restore,
+                                      run_folder)
 from flock_torchrl.config import (TrainConfig, check_resume_overrides, resumed_config,
                                   train_config_from_hydra)
 from flock_torchrl.experiment import STOP_SIGNALS, Experiment
@@ -21,7 +22,7 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
     if cfg.resume:
         checkpoint = find_checkpoint(cfg.resume)
         cfg = resumed_config(read_saved_config(checkpoint), cfg)
-        run_dir = checkpoint.parent.parent
+        run_dir = run_folder(checkpoint)
     experiment = Experiment(cfg, run_dir)
     if checkpoint is not None:
         restore(experiment, checkpoint)
