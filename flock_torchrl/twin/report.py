@@ -116,8 +116,9 @@ class ReportConfig:
                               max_steps=self.max_steps, scale=self.scale, fleet=self.fleet, **keys)
 
 
-def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
-    """Fly `calibration_policy` on perfect links and fit the velocity lag to the telemetry."""
+def calibration_records(cfg: ReportConfig) -> tuple[dict, dict, float]:
+    """Fly `calibration_policy` on perfect links: each UAV's telemetry samples and set-point
+    log, keyed by (layout seed, UAV), and the task's dt."""
     samples, logs = {}, {}
     seeds = [cfg.calibration_seed + k for k in range(cfg.calibration_layouts)]
     require(not set(seeds) & set(range(cfg.layout_seed, cfg.layout_seed + cfg.layouts)),
@@ -128,7 +129,14 @@ def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
         for uav in twin.uavs:
             samples[(seed, uav.index)] = uav.samples_log
             logs[(seed, uav.index)] = uav.commands_log
-    result = calibrate(samples, logs, twin.task.dt, cfg.calibration_horizon_steps)
+    return samples, logs, twin.task.dt
+
+
+def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
+    """Fly `calibration_policy` on perfect links and fit the velocity lag to the telemetry."""
+    samples, logs, dt = calibration_records(cfg)
+    result = calibrate(samples, logs, dt, cfg.calibration_horizon_steps)
+    seeds = sorted({seed for seed, _ in samples})
     return {"policy": cfg.calibration_policy, "layout_seeds": seeds, **result}
 
 
