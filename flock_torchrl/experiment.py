@@ -180,6 +180,22 @@ class Experiment:
                 f"{counters['best_f1_frames']} frames, is {BEST_F1_POLICY}; "
                 f"experiment.select_best_min_f1={exp.onset_f1} leaves such evaluations out")
 
+    def no_onset_note(self) -> str | None:
+        """A run whose budget is spent with no periodic evaluation of its last attempt at F1 >=
+        `experiment.onset_f1`, named: its kept actor has not learned the task."""
+        exp, counters = self.cfg.experiment, self.counters
+        if self.cfg.env.kind == "vmas" or counters["attempt_onset"] \
+                or "best_eval_score" not in counters:
+            return None
+        best = counters.get("best_f1_score", counters["best_eval_score"])
+        attempt = ("" if not counters["restarts"] else
+                   f" of attempt {counters['restarts']} (seed "
+                   f"{attempt_seed(self.cfg.seed, counters['restarts'])}, from frame "
+                   f"{counters['attempt_start_frames']})")
+        return (f"flock-train: no periodic evaluation{attempt} reached F1 >= experiment.onset_f1="
+                f"{exp.onset_f1} (the best: {best:.3f}): the run has not learned the task, nor "
+                f"has its {BEST_POLICY}")
+
     def _restart_without_onset(self) -> bool:
         """Start a new attempt when no periodic evaluation of this attempt reached F1 >=
         `experiment.onset_f1` by `experiment.restart_without_onset_frames` of its frames (a late

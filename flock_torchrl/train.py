@@ -32,6 +32,8 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
     finished = stats["frames"] >= cfg.experiment.total_frames or (
         cfg.experiment.max_wall_minutes is not None
         and stats["train_seconds"] >= 60 * cfg.experiment.max_wall_minutes)
+    if finished and stats["stopped_by"] is None and (note := experiment.no_onset_note()):
+        print(note, file=sys.stderr)
     # the evaluation protocol is the flocking task's (natively or through PettingZoo)
     if cfg.experiment.final_eval and finished and stats["stopped_by"] is None \
             and cfg.env.kind != "vmas":

@@ -444,6 +444,22 @@ def test_a_restart_without_onset_trains_as_a_new_run_of_its_seed(algo, tmp_path,
     assert float(logged.split()[0].split(",")[1]) == 1
 
 
+def test_a_run_that_has_not_learned_says_so_when_its_budget_is_spent(tmp_path, capsys):
+    """No evaluation of the last attempt at experiment.onset_f1: named at the end of the run,
+    not when it stops early (it may still learn), nor for an attempt that reached it."""
+    run(train_config(*RESTART, "experiment.stop_after_frames=768"), tmp_path / "stopped")
+    assert "no periodic evaluation" not in capsys.readouterr().err
+    run(train_config(*RESTART), tmp_path / "spent")
+    assert ("flock-train: no periodic evaluation of attempt 1 (seed 100000, from frame 512) "
+            "reached F1 >= experiment.onset_f1=1.0 (the best: 0.000): the run has not learned the "
+            "task, nor has its policy_best.pt") in capsys.readouterr().err
+    untrained = Experiment(train_config(), tmp_path / "untrained")
+    untrained.train()
+    assert untrained.no_onset_note().startswith("flock-train: no periodic evaluation reached F1")
+    untrained.counters["attempt_onset"] = True
+    assert untrained.no_onset_note() is None
+
+
 def test_resume_after_a_restart_is_exact(tmp_path):
     straight = Experiment(train_config(*RESTART), tmp_path / "straight")
     straight.train()
