@@ -89,6 +89,7 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
                                          conditions=[[0.0, 0.0], [0.1, 0.0]])],
                        latencies_s=[0.0, 0.1], losses=[0.0, 0.5], layouts=2, n_agents=3,
                        calibration_layouts=1, calibration_seed=2, max_steps=60,
+                       digital_model_layouts=5,
                        workers=2)  # cells flown in two processes, reported in grid order
     report = run(cfg, tmp_path)
     saved = json.loads((tmp_path / "report.json").read_text(),
@@ -103,6 +104,11 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
         # the round trip of 0 and 2 x 100 ms in task steps of 50 ms
         assert [delayed[k]["command_delay_steps"] for k in ("0.0", "0.1")] == [0, 4]
         assert delayed["0.0"]["metrics"] == entry["digital_model"]["calibrated"]["metrics"]
+        for model in ("task_model", "calibrated"):  # more layouts, the fleet's first
+            narrow, wide = entry["digital_model"][model], entry["digital_model_wide"][model]
+            assert wide["velocity_lag"] == narrow["velocity_lag"] and wide["layouts"] == 5
+            assert wide["per_layout_F1"][:2] == narrow["per_layout_F1"]
+            assert len(wide["per_layout_F1"]) == 5
     assert [(f["latency_s"], f["loss"]) for f in plain["fleet"]] == [
         (0.0, 0.0), (0.0, 0.5), (0.1, 0.0), (0.1, 0.5)]  # the grid
     assert [(f["latency_s"], f["loss"]) for f in twin["fleet"]] == [(0.0, 0.0), (0.1, 0.0)]
@@ -115,12 +121,15 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     assert (tmp_path / "sim_to_real_F1.png").stat().st_size > 10_000
     assert "| 100 ms | 0% |" in (tmp_path / "report.md").read_text()
     assert "| delay (steps) |" in (tmp_path / "report.md").read_text()
+    assert "- digital model, calibrated model, on 5 layouts (the fleet's first): F1 " in (
+        tmp_path / "report.md").read_text()
 
 
 @pytest.mark.parametrize("values, named", [
     ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
     ({"workers": 0}, "report.workers"),
+    ({"digital_model_layouts": 0}, "report.digital_model_layouts=0 must be an int >= 1"),
     ({"fleet": {"wings": 2}}, "wings"),
     ({"fleet": {"max_steps": 60}}, "fleet.max_steps=60: max_steps is set once"),
     ({"variants": [{"name": "x", "twin": {"n_agents": 3}}]}, "twin.n_agents=3"),

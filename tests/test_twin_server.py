@@ -200,6 +200,10 @@ def test_the_shipped_configs_load():
     assert load_config(FleetConfig, conf / "fleet.yaml").telemetry_rate_hz == 20.0
     assert load_config(TwinConfig, conf / "twin.yaml").policy == "apf_spread"
     assert load_config(LinksConfig, conf / "links.yaml").uplink.latency_s == 0.0
+    from flock_torchrl.twin.report import ReportConfig
+
+    report = load_config(ReportConfig, conf / "report.yaml")
+    assert (report.layouts, report.digital_model_layouts, len(report.variants)) == (4, 200, 6)
 
 
 def test_calibration_recovers_a_known_velocity_lag():

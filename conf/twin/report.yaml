@@ -4,6 +4,8 @@ latencies_s: [0.0, 0.05, 0.1, 0.2]  # one-way, both directions of every UAV's li
 losses: [0.0, 0.01, 0.05]            # i.i.d. loss, both directions
 layouts: 4                           # flights per variant and link setting, seeds layout_seed ..
 layout_seed: 700000
+digital_model_layouts: 200           # the digital models also fly layouts layout_seed .. + 199 (the
+                                     # fleet's first): F1 to +-0.05; null: the fleet's layouts only
 n_agents: 6
 n_obstacles: 6
 max_steps: 150                       # task steps of every flight and digital-model episode

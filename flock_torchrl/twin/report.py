@@ -65,6 +65,9 @@ class ReportConfig:
     losses: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.05])
     layouts: int = 8  # flights per variant and link setting
     layout_seed: int = 700000  # layouts layout_seed .. layout_seed + layouts - 1
+    # episodes of the two digital models on layouts layout_seed .. (the fleet's first): a
+    # policy's F1 there to +-0.05, where the fleet's few layouts leave +-0.2; null: none
+    digital_model_layouts: int | None = None
     n_agents: int = 6
     n_obstacles: int = 6
     max_steps: int = 150  # task steps of every flight and digital-model episode
@@ -95,6 +98,10 @@ class ReportConfig:
         require(all(x <= 1 for x in self.losses), f"report.losses={self.losses!r} must be <= 1")
         require(isinstance(self.layouts, int) and self.layouts >= 1,
                 f"report.layouts={self.layouts!r} must be an int >= 1")
+        require(self.digital_model_layouts is None or (
+            isinstance(self.digital_model_layouts, int) and self.digital_model_layouts >= 1),
+            f"report.digital_model_layouts={self.digital_model_layouts!r} must be an int >= 1 "
+            f"or null")
         require(isinstance(self.workers, int) and self.workers >= 1,
                 f"report.workers={self.workers!r} must be an int >= 1")
         require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
@@ -151,17 +158,18 @@ def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
 
 
 def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
-                  delay_steps: int = 0) -> dict[str, Any]:
+                  delay_steps: int = 0, layouts: int | None = None) -> dict[str, Any]:
     """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` and
-    `delay_steps` of command delay on the layouts."""
+    `delay_steps` of command delay on the first `layouts` (the fleet's) of the layouts."""
     task = cfg.flight().configs()[1].task().replace(velocity_lag=model_lag,
                                                     command_delay_steps=delay_steps)
-    layouts = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(cfg.layouts)])
+    count = cfg.layouts if layouts is None else layouts
+    layouts_flown = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(count)])
     loaded = load_policy(variant.policy, task)
-    env = with_neighbour_history(FlockingEnv(num_envs=cfg.layouts, task=task),
+    env = with_neighbour_history(FlockingEnv(num_envs=count, task=task),
                                  loaded.history_length, loaded.neighbour_history)
-    traj = fly_episodes(env, loaded.module, layouts)
-    return {"velocity_lag": model_lag, "command_delay_steps": delay_steps,
+    traj = fly_episodes(env, loaded.module, layouts_flown)
+    return {"velocity_lag": model_lag, "command_delay_steps": delay_steps, "layouts": count,
             "metrics": evaluate_metrics(traj, task),
             "per_layout_F1": (traj["agents", "status"][:, -1] == 1).float().mean(-1).tolist()}
 
@@ -235,6 +243,10 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
                          variant, cfg, lag, link_delay_steps(cfg, latency))
                          for latency in cfg.latencies_s}},
                  "fleet": []}
+        if cfg.digital_model_layouts is not None:
+            entry["digital_model_wide"] = {
+                model: digital_model(variant, cfg, model_lag, layouts=cfg.digital_model_layouts)
+                for model, model_lag in (("task_model", 1.0), (CALIBRATED, lag))}
         report["variants"][variant.name] = entry
         print(f"{variant.name}: digital model F1 task model "
               f"{entry['digital_model']['task_model']['metrics']['F1_arrival_rate']['mean']:.3f}"
@@ -299,6 +311,12 @@ def markdown(report: dict[str, Any]) -> str:
             lines.append(f"- digital model, {label} (velocity lag {d['velocity_lag']:.4g}): "
                          + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(d['metrics'], m))}"
                                      for m in SHOWN))
+        for model, d in entry.get("digital_model_wide", {}).items():
+            f1 = d["metrics"]["F1_arrival_rate"]
+            label = {"task_model": "task's model", CALIBRATED: "calibrated model"}[model]
+            lines.append(f"- digital model, {label}, on {d['layouts']} layouts (the fleet's "
+                         f"first): F1 {_fmt(f1['mean'])} +- {_fmt(f1['ci95'])}, F3 "
+                         f"{_fmt(_mean(d['metrics'], 'F3_collision_rate'))}")
         dm = entry["digital_model"][CALIBRATED]["metrics"]
         delayed = entry["digital_model"][WITH_LINK_DELAY]
         lines.append("- digital model, calibrated, with the link's round trip as command delay: "
