@@ -43,6 +43,7 @@ from flock_torchrl.twin.scale import TwinConfigError, require
 
 CALIBRATED = "calibrated"
 WITH_LINK_DELAY = "calibrated_with_link_delay"
+MODEL_LABELS = {"task_model": "task's model", CALIBRATED: "calibrated model"}
 SHOWN = ("F1_arrival_rate", "F3_collision_rate", "F6_arrival_time", "F7_neighbour_distance")
 
 
@@ -160,7 +161,8 @@ def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
 def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
                   delay_steps: int = 0, layouts: int | None = None) -> dict[str, Any]:
     """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` and
-    `delay_steps` of command delay on the first `layouts` (the fleet's) of the layouts."""
+    `delay_steps` of command delay on `layouts` layouts from `cfg.layout_seed` on (null: the
+    fleet's `cfg.layouts`)."""
     task = cfg.flight().configs()[1].task().replace(velocity_lag=model_lag,
                                                     command_delay_steps=delay_steps)
     count = cfg.layouts if layouts is None else layouts
@@ -306,16 +308,15 @@ def markdown(report: dict[str, Any]) -> str:
                       f"step(s) ahead"]
     for name, entry in report["variants"].items():
         lines += ["", f"## {name} (`{entry['policy']}`, twin {json.dumps(entry['twin'])})", ""]
-        for model, label in (("task_model", "task's model"), (CALIBRATED, "calibrated model")):
+        for model, label in MODEL_LABELS.items():
             d = entry["digital_model"][model]
             lines.append(f"- digital model, {label} (velocity lag {d['velocity_lag']:.4g}): "
                          + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(d['metrics'], m))}"
                                      for m in SHOWN))
         for model, d in entry.get("digital_model_wide", {}).items():
             f1 = d["metrics"]["F1_arrival_rate"]
-            label = {"task_model": "task's model", CALIBRATED: "calibrated model"}[model]
-            lines.append(f"- digital model, {label}, on {d['layouts']} layouts (the fleet's "
-                         f"first): F1 {_fmt(f1['mean'])} +- {_fmt(f1['ci95'])}, F3 "
+            lines.append(f"- digital model, {MODEL_LABELS[model]}, on {d['layouts']} layouts "
+                         f"(the fleet's first): F1 {_fmt(f1['mean'])} +- {_fmt(f1['ci95'])}, F3 "
                          f"{_fmt(_mean(d['metrics'], 'F3_collision_rate'))}")
         dm = entry["digital_model"][CALIBRATED]["metrics"]
         delayed = entry["digital_model"][WITH_LINK_DELAY]
