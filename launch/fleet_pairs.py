@@ -1,0 +1,78 @@
+"""Two variants of sim-to-real reports on the same fleet flights, layout by layout.
+
+    python launch/fleet_pairs.py OUT.json REPORT_DIR [...] --pair A=B [--pair ...]
+
+Every REPORT_DIR holds a `twin.report` run's report.json; variants are found by name across
+them. A pair is compared at each link setting both flew on the same layouts (the report's
+`layout_seed` and `layouts`, links seeded by the layout): per layout the fleet's F1 of A minus
+B, the wins, losses and ties of A, the mean difference, and Wilcoxon's signed-rank p that A
+arrives more (one-sided; ties dropped).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from scipy.stats import wilcoxon
+
+from flock_torchrl.results import read_json, write_json_atomic
+
+
+def variants_of(report_dirs: list[str]) -> dict[str, dict]:
+    """name -> {layouts: (seed, count), cells: {(latency, loss): per-layout F1}}."""
+    found = {}
+    for folder in report_dirs:
+        report = read_json(Path(folder) / "report.json")
+        layouts = (report["config"]["layout_seed"], report["config"]["layouts"])
+        for name, entry in report["variants"].items():
+            if name in found:
+                raise SystemExit(f"variant {name!r} is in more than one report ({folder})")
+            found[name] = {"layouts": layouts, "report": folder,
+                           "cells": {(f["latency_s"], f["loss"]): f["per_layout_F1"]
+                                     for f in entry["fleet"]}}
+    return found
+
+
+def compare(a: dict, b: dict) -> list[dict]:
+    if a["layouts"] != b["layouts"]:
+        raise SystemExit(f"the pair flew different layouts: {a['layouts']} and {b['layouts']}")
+    rows = []
+    for cell in sorted(set(a["cells"]) & set(b["cells"])):
+        diffs = [x - y for x, y in zip(a["cells"][cell], b["cells"][cell])]
+        nonzero = [d for d in diffs if d != 0]
+        rows.append({"latency_s": cell[0], "loss": cell[1], "layouts": len(diffs),
+                     "mean_difference": sum(diffs) / len(diffs),
+                     "wins": sum(d > 0 for d in diffs), "losses": sum(d < 0 for d in diffs),
+                     "ties": len(diffs) - len(nonzero),
+                     "p_greater": (float(wilcoxon(nonzero, alternative="greater").pvalue)
+                                   if nonzero else None)})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out")
+    parser.add_argument("reports", nargs="+")
+    parser.add_argument("--pair", action="append", required=True, help="A=B")
+    args = parser.parse_args()
+    variants = variants_of(args.reports)
+    result = {"command": "python launch/fleet_pairs.py " + " ".join(
+        [args.out, *args.reports, *(f"--pair {p}" for p in args.pair)]), "pairs": {}}
+    for pair in args.pair:
+        a, _, b = pair.partition("=")
+        missing = [n for n in (a, b) if n not in variants]
+        if missing:
+            raise SystemExit(f"--pair {pair}: {missing} not in the reports; variants: "
+                             f"{sorted(variants)}")
+        result["pairs"][pair] = compare(variants[a], variants[b])
+        for row in result["pairs"][pair]:
+            p = "-" if row["p_greater"] is None else f"{row['p_greater']:.3f}"
+            print(f"{pair} at {row['latency_s'] * 1e3:.0f} ms, {row['loss']:.0%}: "
+                  f"{row['mean_difference']:+.3f} over {row['layouts']} layouts, "
+                  f"{row['wins']}-{row['losses']}-{row['ties']}, p {p}")
+    write_json_atomic(args.out, result)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,5 @@
+- policies=['src552k_seed2=results/twin/rates/bcddpg_src552k_seed2_best.pt','ft_lag128_intended_seed2=results/twin/rates/bcddpg_twin_intended_seed2_best.pt','ft_lag200_intended_seed2=results/twin/scratch/bcddpg_twin_lag200_intended_seed2_best.pt']
+- n_obstacles=[6]
+- episodes=200
+- batch_size=200
+- save_trajectories=false
