@@ -61,6 +61,8 @@ def main() -> None:
         [args.out, *args.reports, *(f"--pair {p}" for p in args.pair)]), "pairs": {}}
     for pair in args.pair:
         a, _, b = pair.partition("=")
+        if not a or not b:
+            raise SystemExit(f"--pair {pair!r} is not A=B")
         missing = [n for n in (a, b) if n not in variants]
         if missing:
             raise SystemExit(f"--pair {pair}: {missing} not in the reports; variants: "

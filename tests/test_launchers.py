@@ -582,6 +582,45 @@ def test_paired_sign_test_on_the_committed_screen_evaluations(tmp_path):
     assert not (tmp_path / "no.json").exists()
 
 
+def test_fleet_pairs_on_the_committed_twin_reports(tmp_path):
+    """launch/fleet_pairs.py: the lag-0.2 fine-tune against its source on the same 16 fleet
+    layouts, per link setting; wins, mean and Wilcoxon's p from the reports' per-layout F1;
+    bad pairs and pairs of different layouts refused by name."""
+    import json
+
+    from scipy.stats import wilcoxon
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "fleet_pairs.py"
+    reports = [root / "results/twin/scratch" / d for d in ("sim_to_real", "sim_to_real_ft200")]
+    out = tmp_path / "pairs.json"
+    result = run_script(script, out, *reports, "--pair", "ft_lag200_intended=r200_src552k")
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = json.loads(out.read_text())["pairs"]["ft_lag200_intended=r200_src552k"]
+    flown = [{(f["latency_s"], f["loss"]): f["per_layout_F1"] for f in
+              json.loads((d / "report.json").read_text())["variants"][name]["fleet"]}
+             for d, name in zip(reports[::-1], ("ft_lag200_intended", "r200_src552k"))]
+    assert [(r["latency_s"], r["loss"]) for r in rows] == [(0.0, 0.0), (0.1, 0.01)]
+    for row in rows:
+        a, b = (f[(row["latency_s"], row["loss"])] for f in flown)
+        diffs = [x - y for x, y in zip(a, b)]
+        assert row["layouts"] == len(diffs) == 16
+        assert (row["wins"], row["losses"]) == (sum(d > 0 for d in diffs),
+                                                sum(d < 0 for d in diffs))
+        assert row["mean_difference"] == pytest.approx(sum(diffs) / 16)
+        assert row["p_greater"] == pytest.approx(
+            wilcoxon([d for d in diffs if d], alternative="greater").pvalue)
+    assert "ft_lag200_intended=r200_src552k at 0 ms, 0%:" in result.stdout
+    for bad, named in [("ft_lag200_intended=nosuch", "['nosuch'] not in the reports"),
+                       ("ft_lag200_intended", "is not A=B")]:
+        refused = run_script(script, tmp_path / "no.json", *reports, "--pair", bad)
+        assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
+    other = run_script(script, tmp_path / "no.json", root / "results/twin/rates/sim_to_real",
+                       reports[1], "--pair", "ft_lag200_intended=bcddpg_src552k")
+    assert other.returncode != 0 and "different layouts" in other.stderr
+    assert not (tmp_path / "no.json").exists()
+
+
 def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
     """launch/restart_rule_census.py on the ten DDPG runs at M = 6: the rule at 0.61M frames
     restarts the three that had no onset by then (seeds 1 and 9 started at 0.80M and 0.75M,
