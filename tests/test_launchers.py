@@ -621,6 +621,29 @@ def test_fleet_pairs_on_the_committed_twin_reports(tmp_path):
     assert not (tmp_path / "no.json").exists()
 
 
+def test_digital_model_lags_reproduces_the_committed_report_s_digital_model(tmp_path):
+    """launch/digital_model_lags.py at the task's model (lag 1) and the report's lag, on the
+    report's 16 layouts: the report's own digital-model F1s, beside its fleet F1."""
+    import json
+
+    root = Path(__file__).resolve().parents[1]
+    folder = root / "results/twin/scratch/sim_to_real_ft200"
+    out = tmp_path / "lags.json"
+    result = run_script(root / "launch" / "digital_model_lags.py", folder, out, "1.0", "0.128")
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads((folder / "report.json").read_text())["variants"]["ft_lag200_intended"]
+    row = json.loads(out.read_text())["variants"]["ft_lag200_intended"]
+    models = report["digital_model"]
+    for lag, model in (("1.0", models["task_model"]), ("0.128", models["calibrated"])):
+        assert row["digital_model"][lag]["F1_16_layouts"] == model["metrics"][
+            "F1_arrival_rate"]["mean"]
+    delayed = models["calibrated_with_link_delay"]["0.1"]
+    assert delayed["command_delay_steps"] == 2
+    assert row["digital_model"]["0.128"]["F1_16_layouts_delay_2"] == delayed["metrics"][
+        "F1_arrival_rate"]["mean"]
+    assert row["fleet_F1"]["0.0_0.0"] == report["fleet"][0]["metrics"]["F1_arrival_rate"]["mean"]
+
+
 def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
     """launch/restart_rule_census.py on the ten DDPG runs at M = 6: the rule at 0.61M frames
     restarts the three that had no onset by then (seeds 1 and 9 started at 0.80M and 0.75M,
