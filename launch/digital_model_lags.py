@@ -24,8 +24,25 @@ LAGS = (1.0, 0.128, 0.2, 0.33, 0.5)
 WIDE_LAYOUTS = 200
 
 
+def parse_lags(lags: tuple[str, ...]) -> list[float]:
+    """The velocity lags asked for, each a number in (0, 1]; none: `LAGS`."""
+    parsed = []
+    for text in lags:
+        try:
+            lag = float(text)
+        except ValueError:
+            raise SystemExit(f"lag {text!r} is not a number") from None
+        if not 0 < lag <= 1:
+            raise SystemExit(f"lag {text!r} must be in (0, 1]")
+        parsed.append(lag)
+    return parsed or list(LAGS)
+
+
 def main(report_dir: str, out: str, *lags: str) -> None:
     torch.set_num_threads(1)
+    chosen = parse_lags(lags)
+    if not (Path(report_dir) / "report.json").is_file():
+        raise SystemExit(f"{report_dir!r} holds no report.json")
     report = read_json(Path(report_dir) / "report.json")
     cfg = ReportConfig(**report["config"])
     rows = {}
@@ -33,7 +50,7 @@ def main(report_dir: str, out: str, *lags: str) -> None:
         fleet = report["variants"][variant.name]["fleet"]
         row = {"fleet_F1": {f"{f['latency_s']}_{f['loss']}": f["metrics"]["F1_arrival_rate"]["mean"]
                             for f in fleet}, "digital_model": {}}
-        for lag in [float(x) for x in lags] or LAGS:
+        for lag in chosen:
             paired = digital_model(variant, cfg, lag)
             wide = digital_model(variant, cfg, lag, layouts=WIDE_LAYOUTS)
             row["digital_model"][str(lag)] = {

@@ -618,7 +618,23 @@ def test_fleet_pairs_on_the_committed_twin_reports(tmp_path):
     other = run_script(script, tmp_path / "no.json", root / "results/twin/rates/sim_to_real",
                        reports[1], "--pair", "ft_lag200_intended=bcddpg_src552k")
     assert other.returncode != 0 and "different layouts" in other.stderr
+    twice = run_script(script, tmp_path / "no.json", *reports, reports[1],
+                       "--pair", "ft_lag200_intended=r200_src552k")
+    assert twice.returncode != 0 and "flew layouts 700000..700015" in twice.stderr
     assert not (tmp_path / "no.json").exists()
+    # pooled with the 32 layouts after them, flown by both in one more report
+    more = root / "results/twin/scratch/sim_to_real_more32"
+    pooled = run_script(script, out, *reports, more, "--pair", "ft_lag200_intended=r200_src552k")
+    assert pooled.returncode == 0, pooled.stderr[-3000:]
+    extra = {name: {(f["latency_s"], f["loss"]): f["per_layout_F1"] for f in entry["fleet"]}
+             for name, entry in json.loads((more / "report.json").read_text())["variants"].items()}
+    for row in json.loads(out.read_text())["pairs"]["ft_lag200_intended=r200_src552k"]:
+        cell = (row["latency_s"], row["loss"])
+        a = flown[0][cell] + extra["ft_lag200_intended"][cell]
+        b = flown[1][cell] + extra["r200_src552k"][cell]
+        assert row["layouts"] == 48 and row["layout_seeds"] == "700000-700047"
+        assert row["mean_A"] == pytest.approx(sum(a) / 48)
+        assert row["mean_difference"] == pytest.approx((sum(a) - sum(b)) / 48)
 
 
 def test_digital_model_lags_reproduces_the_committed_report_s_digital_model(tmp_path):
@@ -642,6 +658,13 @@ def test_digital_model_lags_reproduces_the_committed_report_s_digital_model(tmp_
     assert row["digital_model"]["0.128"]["F1_16_layouts_delay_2"] == delayed["metrics"][
         "F1_arrival_rate"]["mean"]
     assert row["fleet_F1"]["0.0_0.0"] == report["fleet"][0]["metrics"]["F1_arrival_rate"]["mean"]
+    for args, named in [((folder, "x", "0.2"), "lag 'x' is not a number"),
+                        ((folder, "1.5"), "lag '1.5' must be in (0, 1]"),
+                        ((tmp_path, "0.2"), "holds no report.json")]:
+        refused = run_script(root / "launch" / "digital_model_lags.py", args[0],
+                             tmp_path / "no.json", *args[1:])
+        assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]
+    assert not (tmp_path / "no.json").exists()
 
 
 def test_restart_rule_census_of_the_committed_ten_ddpg_runs(tmp_path):
