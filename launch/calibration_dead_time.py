@@ -39,7 +39,8 @@ def main(out: str | None = None) -> None:
             log = copy.copy(logs[uav])
             log.delay += dead * dt
             out += [(a, b, log) for a, b in sample_pairs(uav_samples, horizon * dt, dt / 2)
-                    if a.t >= logs[uav].first_effective]  # the same pairs for every d
+                    if logs[uav].first_effective <= a.t
+                    and b.t <= logs[uav].commanded_until(dt)]  # the same pairs for every d
         return sorted(out, key=lambda p: p[0].t)
 
     rows = []

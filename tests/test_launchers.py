@@ -704,3 +704,48 @@ def test_plot_learning_curves_script_names_a_run_without_the_metric(tmp_path):
                              capture_output=True, text=True, timeout=120)
     assert missing.returncode != 0 and "has no logged eval/F1_arrival_rate" in missing.stderr
     assert not (tmp_path / "none.png").exists()
+
+
+def test_calibration_second_order_recovers_a_known_response():
+    """launch/calibration_second_order.py on telemetry of a known underdamped response (2
+    samples per step, a random set-point each step, one UAV no longer commanded after step 60):
+    the fit finds omega and zeta within 5 %, predicts 10x better than the task's model at 1-8
+    steps, and leaves the uncommanded UAV's braking out."""
+    import importlib.util
+
+    import numpy as np
+
+    from flock_torchrl.twin.calibration import CommandLog, Sample, prediction_error
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "calibration_second_order", root / "launch" / "calibration_second_order.py")
+    second_order = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(second_order)
+    rng = np.random.default_rng(0)
+    omega, zeta, dt, fine = 15.0, 0.4, 0.05, 400
+    samples, logs = {}, {}
+    for uav in range(3):
+        pos, vel, accel, log, record = np.zeros(2), np.zeros(2), np.zeros(2), CommandLog(), []
+        for k in range(120):
+            commanded = uav < 2 or k < 60
+            if commanded:
+                log.add(k * dt, rng.uniform(-0.3, 0.3, 2))
+            for j in range(fine):  # semi-implicit Euler, fine enough to stand for the vehicle
+                if j % (fine // 2) == 0:
+                    record.append(Sample(k * dt + j * dt / fine, pos.copy(), vel.copy()))
+                target = log.commands[-1] if commanded else np.zeros(2)
+                accel = accel + dt / fine * (omega ** 2 * (target - vel) - 2 * zeta * omega * accel)
+                vel = vel + dt / fine * accel
+                pos = pos + dt / fine * vel
+        samples[uav], logs[uav] = record, log
+    pairs = {h: second_order.paired_samples(samples, logs, dt, h) for h in (1, 2, 4, 8)}
+    assert all(a.t < 60 * dt for a, _, log, _ in pairs[1] if log is logs[2])
+    assert all(b.t <= 61 * dt + 1e-9 for _, b, log, _ in pairs[8] if log is logs[2])
+    batches = {h: second_order.SecondOrderBatch(p, h) for h, p in pairs.items()}
+    fitted = second_order.fit_second_order(list(batches.values()), start=(10.0, 0.7))
+    assert fitted == pytest.approx((omega, zeta), rel=0.05)  # w from a three-point difference
+    for h, batch in batches.items():
+        task = prediction_error([p[:3] for p in pairs[h]], 1.0, dt)
+        # the velocity's derivative from two samples a half step apart limits it
+        assert batch.error(*fitted) < 0.1 * task

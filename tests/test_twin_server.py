@@ -221,6 +221,20 @@ def test_calibration_recovers_a_known_velocity_lag():
             vel = vel + alpha * (command - vel)
             pos = pos + vel * dt
         samples[uav], logs[uav] = record, log
+    # a UAV whose set-points end at step 60 (arrived): it brakes to a hold the model does not
+    # describe, and those samples are left out of the fit
+    pos, vel, log, record = np.zeros(2), np.zeros(2), CommandLog(), []
+    for k in range(100):
+        record.append(Sample(k * dt, pos.copy(), vel.copy()))
+        if k < 60:
+            command = rng.uniform(-0.3, 0.3, 2)
+            log.add(k * dt, command)
+            vel = vel + alpha * (command - vel)
+        else:
+            vel = 0.5 * vel
+        pos = pos + vel * dt
+    samples[2], logs[2] = record, log
+    assert logs[2].commanded_until(dt) == pytest.approx(60 * dt)
     result = calibrate(samples, logs, dt, horizon_steps=4)
     assert result["alpha"] == pytest.approx(alpha, abs=1e-3)
     for horizon in ("one_step", "4_steps"):

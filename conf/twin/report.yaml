@@ -18,7 +18,8 @@ calibration_layouts: 4
 calibration_seed: 100
 calibration_horizon_steps: 1         # fit the lag to predict the next telemetry sample
 velocity_lag: 0.128                  # the lag the twin-trained policy was trained with (the fit of
-                                     # these calibration flights when it was made); null: the fit
+                                     # these calibration flights when it was made, with the samples
+                                     # of uncommanded UAVs; without them 0.179); null: the fit
 workers: 2                           # processes flying the (variant, link setting) cells at once
 # conditions: [latency_s, loss] pairs a variant flies (null: the whole grid); a flight takes
 # 5-30 s of one core

@@ -9,10 +9,12 @@ model; the time constant is -dt / ln(1 - alpha).
 `predict` carries a UAV from one telemetry sample to a later time under the set-points in
 effect at the UAV meanwhile (each takes effect when it arrives: sent time plus the downlink
 delay). Calibration fits alpha to a flight's telemetry by minimising the error of predicting each
-sample from the one `horizon_steps` task steps before (`fit_velocity_lag`; a first-order lag
-fitted one step ahead is too slow further ahead, as a multirotor's response is closer to a
-delayed second-order one), and reports the task model's and the fitted model's prediction
-errors one step and `horizon_steps` ahead on held-out samples (`calibrate`).
+sample from the one `horizon_steps` task steps before (`fit_velocity_lag`), over the spans a UAV
+was commanded all through (`commanded_pairs`: not after its last set-point, when it has arrived,
+crashed or holds), and reports the task model's and the fitted model's prediction errors one
+step and `horizon_steps` ahead on held-out samples (`calibrate`). A multirotor's response is
+closer to an underdamped second-order one (`launch/calibration_second_order.py`), so a
+first-order lag fits one horizon at a time.
 
 ```
 python -m flock_torchrl.twin.calibration runs/flight/twin/telemetry.jsonl
@@ -53,6 +55,11 @@ class CommandLog:
     @property
     def first_effective(self) -> float:
         return self.times[0] + self.delay if self.times else math.inf
+
+    def commanded_until(self, dt: float) -> float:
+        """The end of the last set-point's control period at the UAV; after it the UAV is not
+        commanded (arrived, crashed or holding) and the model does not describe it."""
+        return self.times[-1] + self.delay + dt if self.times else -math.inf
 
     def pieces(self, t0: float, t1: float) -> list[tuple[float, float, np.ndarray | None]]:
         """`(start, end, command)` covering [t0, t1]; command None before the first one."""
@@ -110,6 +117,16 @@ def sample_pairs(samples: list[Sample], horizon: float,
     return pairs
 
 
+def commanded_pairs(samples: dict, logs: dict, dt: float,
+                    horizon_steps: float) -> list[tuple[Sample, Sample, CommandLog]]:
+    """Every UAV's sample pairs `horizon_steps` task steps apart (within dt / 2) whose span the
+    UAV was commanded all through, with its log; by the first sample's time."""
+    pairs = [(a, b, logs[uav]) for uav, s in samples.items()
+             for a, b in sample_pairs(s, horizon_steps * dt, dt / 2)
+             if logs[uav].first_effective <= a.t and b.t <= logs[uav].commanded_until(dt)]
+    return sorted(pairs, key=lambda p: p[0].t)
+
+
 def prediction_error(pairs: list[tuple[Sample, Sample, CommandLog]], alpha: float,
                      dt: float) -> float:
     """Mean distance (task units) between each sample and its prediction from the one before."""
@@ -133,12 +150,10 @@ def calibrate(samples: dict[int, list[Sample]], logs: dict[int, CommandLog], dt:
               horizon_steps: int = 1, min_pairs: int = 20) -> dict:
     """Fit alpha to predicting each commanded sample `horizon_steps` task steps ahead, on the
     first half (in time) of the samples; on the second half, both models' errors at that
-    horizon and at one step (the next sample, about dt later)."""
+    horizon and at one step (the next sample, about dt later). Only spans the UAV was commanded
+    all through count (`commanded_pairs`)."""
     def pairs_at(horizon):
-        pairs = [(a, b, logs[uav]) for uav, s in samples.items()
-                 for a, b in sample_pairs(s, horizon * dt, dt / 2)
-                 if a.t >= logs[uav].first_effective]
-        return sorted(pairs, key=lambda p: p[0].t)
+        return commanded_pairs(samples, logs, dt, horizon)
 
     fit_on = pairs_at(horizon_steps)
     if len(fit_on) < min_pairs:
