@@ -47,6 +47,33 @@ def force_mode_velocity(action: torch.Tensor, vel: torch.Tensor, heading: torch.
     return direction * speed[..., None], new_heading
 
 
+def second_order_maps(omega: float, zeta: float, dt: float,
+                      device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact one-step maps of dv/dt = w, dw/dt = omega^2 (c - v) - 2 zeta omega w under a
+    constant set-point c, with x = v - c: (x, w) after dt is Phi (x, w), and the mean of x over
+    the step is the first row of Mean (x, w) (`[2, 2]` each, from the exponential of the
+    augmented system)."""
+    a = torch.tensor([[0.0, 1.0], [-omega ** 2, -2 * zeta * omega]], dtype=torch.float64)
+    augmented = torch.zeros(4, 4, dtype=torch.float64)
+    augmented[:2, :2], augmented[:2, 2:] = a * dt, torch.eye(2, dtype=torch.float64) * dt
+    exp = torch.linalg.matrix_exp(augmented)
+    return exp[:2, :2].float().to(device), (exp[:2, 2:] / dt).float().to(device)
+
+
+def second_order_response(command: torch.Tensor, vel: torch.Tensor, accel: torch.Tensor,
+                          maps: tuple[torch.Tensor, torch.Tensor]
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of the second-order response from (`vel`, `accel`) towards `command`: the
+    velocity at the step's end, its mean over the step (what the position moves by) and dv/dt
+    at the end."""
+    phi, mean = maps
+    x = vel - command
+    x_end = phi[0, 0] * x + phi[0, 1] * accel
+    accel_end = phi[1, 0] * x + phi[1, 1] * accel
+    mean_x = mean[0, 0] * x + mean[0, 1] * accel
+    return command + x_end, command + mean_x, accel_end
+
+
 def advance_positions(pos: torch.Tensor, vel: torch.Tensor, dt: float,
                       arena_half_size: float) -> torch.Tensor:
     """u' = u + v' dt, clipped into the area `[-h, h]^2`."""

@@ -72,6 +72,10 @@ class TaskConfig:
     # fraction of the change to the commanded velocity a UAV makes in one step: 1 is the task's
     # instant response; < 1 is a first-order lag (the digital twin's calibrated model)
     velocity_lag: float = 1.0
+    # an underdamped second-order response instead, the multirotor's (velocity_lag stays 1):
+    # dv/dt = w, dw/dt = omega^2 (c - v) - 2 zeta omega w, omega per task second; null: none
+    velocity_omega: float | None = None
+    velocity_zeta: float = 0.41
     # task steps between a command and its effect (0: the task's; > 0 models the round trip of
     # a link and the vehicle's dead time, docs/task.md 3.3)
     command_delay_steps: int = 0
@@ -133,6 +137,14 @@ class TaskConfig:
                      "formation_spacing", "obstacle_sensing_range"):
             _check(getattr(self, name) > 0, name, getattr(self, name), "must be > 0")
         _check(0 < self.velocity_lag <= 1, "velocity_lag", self.velocity_lag, "must be in (0, 1]")
+        _check(self.velocity_omega is None or (math.isfinite(self.velocity_omega)
+                                               and self.velocity_omega > 0),
+               "velocity_omega", self.velocity_omega, "must be null or a finite number > 0")
+        _check(math.isfinite(self.velocity_zeta) and self.velocity_zeta >= 0, "velocity_zeta",
+               self.velocity_zeta, "must be a finite number >= 0")
+        _check(self.velocity_omega is None or self.velocity_lag == 1, "velocity_lag",
+               self.velocity_lag, f"must be 1 with velocity_omega = {self.velocity_omega} (one "
+               f"velocity response at a time)")
         _check(isinstance(self.command_delay_steps, int) and self.command_delay_steps >= 0,
                "command_delay_steps", self.command_delay_steps, "must be an int >= 0")
         _check(self.v_min >= 0, "v_min", self.v_min, "must be >= 0")

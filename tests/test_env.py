@@ -72,6 +72,39 @@ def test_velocity_lag_approaches_the_commanded_velocity(make_scene):
     assert out["agents", "vel"][0, 0, 0].item() == pytest.approx(0.3, abs=1e-4)
 
 
+def test_second_order_response_overshoots_and_settles_as_the_closed_form(make_scene):
+    """With velocity_omega the velocity follows dv/dt = w, dw/dt = omega^2 (c - v) - 2 zeta
+    omega w (underdamped at zeta 0.41: it overshoots by exp(-pi zeta / sqrt(1 - zeta^2))), and
+    the position moves by the step's mean velocity."""
+    omega, zeta, dt = 15.9, 0.41, 0.05
+    env, td = make_scene([[[0.0, 0.0]]], FAR_TARGET, velocity_omega=omega, velocity_zeta=zeta)
+    out, speeds, moved = td, [], []  # from the start velocity 0.15 towards 0.3
+    for _ in range(40):
+        before = out["agents", "pos"][0, 0, 0].item()
+        out = step(env, out, [1.0, 0.0])
+        speeds.append(out["agents", "vel"][0, 0, 0].item())
+        moved.append(out["agents", "pos"][0, 0, 0].item() - before)
+    damped = omega * math.sqrt(1 - zeta ** 2)
+
+    def closed_form(t):  # the step response of the same system, from 0.15 at rest (w = 0)
+        return 0.3 - 0.15 * math.exp(-zeta * omega * t) * (
+            math.cos(damped * t) + zeta * omega / damped * math.sin(damped * t))
+
+    assert speeds == pytest.approx([closed_form((k + 1) * dt) for k in range(40)], abs=1e-5)
+    for k in (0, 1, 5):  # the position by the integral of the velocity over each step
+        grid = [(k + j / 1000) * dt for j in range(1001)]
+        integral = sum(closed_form(a) + closed_form(b) for a, b in zip(grid, grid[1:])) * dt / 2000
+        assert moved[k] == pytest.approx(integral, abs=1e-6)
+    overshoot = (max(speeds) - 0.3) / 0.15
+    assert overshoot == pytest.approx(math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2)),
+                                      abs=0.03)  # sampled once per step, near the peak
+    assert speeds[-1] == pytest.approx(0.3, abs=1e-4)
+    with pytest.raises(TaskConfigError, match="velocity_lag=0.5 must be 1 with velocity_omega"):
+        TaskConfig(velocity_omega=omega, velocity_lag=0.5).validate()
+    with pytest.raises(TaskConfigError, match="velocity_omega=-1.0 must be null or a finite"):
+        TaskConfig(velocity_omega=-1.0).validate()
+
+
 def test_command_delay_applies_each_command_that_many_steps_later(make_scene):
     env, td = make_scene([[[0.0, 0.0]]], FAR_TARGET, command_delay_steps=2)
     speeds = []
@@ -102,6 +135,15 @@ def test_command_delay_and_lag_continue_exactly_from_a_checkpoint():
     plain = FlockingEnv(num_envs=3, seed=4, velocity_lag=0.4)
     assert not torch.equal(run(plain, plain.reset(), actions[:6])["agents", "pos"],
                            td["agents", "pos"])
+
+    second = FlockingEnv(num_envs=3, seed=4, velocity_omega=15.9, command_delay_steps=1)
+    td = run(second, second.reset(), actions[:6])
+    state = second.state_dict_for_checkpoint()
+    assert state["accel"].abs().sum() > 0  # the response's dv/dt is part of the state
+    restored = FlockingEnv(num_envs=3, seed=99, velocity_omega=15.9, command_delay_steps=1)
+    restored.load_state_dict_from_checkpoint(state)
+    assert torch.equal(run(restored, td.clone(), actions[6:])["agents", "pos"],
+                       run(second, td.clone(), actions[6:])["agents", "pos"])
 
 
 def test_positions_are_clipped_into_the_area(make_scene):

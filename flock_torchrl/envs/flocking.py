@@ -131,6 +131,7 @@ class FlockingEnv(EnvBase):
         self.step_count = torch.zeros(b, dtype=torch.long, device=dev)
         # commanded velocities not yet in effect, oldest first (task.command_delay_steps)
         self.pending_vel = torch.zeros(b, n, self.task.command_delay_steps, 2, device=dev)
+        self.accel = torch.zeros(b, n, 2, device=dev)  # dv/dt, with task.velocity_omega
 
     # ------------------------------------------------------------------ seeding and state
     def _set_seed(self, seed: int | None) -> None:
@@ -153,7 +154,7 @@ class FlockingEnv(EnvBase):
     def state_dict_for_checkpoint(self) -> dict:
         """Everything needed to continue these episodes exactly: state tensors and RNG state."""
         names = ("pos", "vel", "heading", "status", "has_collided", "target_pos", "obstacle_pos",
-                 "obstacle_radius", "step_count", "pending_vel")
+                 "obstacle_radius", "step_count", "pending_vel", "accel")
         state = {name: getattr(self, name).clone() for name in names}
         state["generator"] = self._generator.get_state()
         pool = self._layout_pool
@@ -218,7 +219,7 @@ class FlockingEnv(EnvBase):
                   "vel": torch.stack((torch.cos(heading), torch.sin(heading)), -1) * speed,
                   "status": dyn.FLYING, "has_collided": False, "target_pos": layouts.target_pos,
                   "obstacle_pos": layouts.obstacle_pos, "obstacle_radius": layouts.obstacle_radius,
-                  "step_count": 0, **(motion or {})}
+                  "step_count": 0, "accel": 0.0, **(motion or {})}
         # until the first command takes effect the UAVs keep the velocity they start with
         values["pending_vel"] = torch.as_tensor(values["vel"], dtype=self.vel.dtype,
                                                 device=self.device).unsqueeze(-2).expand(
@@ -243,12 +244,18 @@ class FlockingEnv(EnvBase):
         if task.command_delay_steps:
             queued = torch.cat((self.pending_vel, vel.unsqueeze(-2)), dim=-2)
             vel, self.pending_vel = queued[..., 0, :], queued[..., 1:, :]
-        if task.velocity_lag < 1:
+        accel = self.accel
+        if task.velocity_omega is not None:
+            vel, step_vel, accel = dyn.second_order_response(
+                vel, self.vel, self.accel, self._second_order_maps())
+        elif task.velocity_lag < 1:
             vel = self.vel + task.velocity_lag * (vel - self.vel)
+        if task.velocity_omega is None:
+            step_vel = vel
         prev_pos = self.pos
         moving = active.unsqueeze(-1)
         vel = torch.where(moving, vel, torch.zeros_like(vel))
-        pos = torch.where(moving, dyn.advance_positions(prev_pos, vel, task.dt,
+        pos = torch.where(moving, dyn.advance_positions(prev_pos, step_vel, task.dt,
                                                         task.arena_half_size), prev_pos)
         uav_distance = dyn.pairwise_distance(pos)
         surface = dyn.obstacle_surface_distance(pos, self.obstacle_pos, self.obstacle_radius)
@@ -258,6 +265,7 @@ class FlockingEnv(EnvBase):
         stopped = (status != dyn.FLYING).unsqueeze(-1)
         self.pos, self.heading, self.status = pos, torch.where(active, heading, self.heading), status
         self.vel = torch.where(stopped, torch.zeros_like(vel), vel)
+        self.accel = torch.where(stopped | ~moving, torch.zeros_like(accel), accel)
         self.has_collided = self.has_collided | collisions.any
         self.step_count = self.step_count + 1
         selected = self._select_neighbours(uav_distance)
@@ -266,6 +274,13 @@ class FlockingEnv(EnvBase):
         out = self._observe(uav_distance, surface, selected)
         out.set(("agents", "reward"), sum(terms.values()).unsqueeze(-1))
         return out
+
+    def _second_order_maps(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`dyn.second_order_maps` of this task, made once."""
+        if getattr(self, "_second_order_cache", None) is None:
+            self._second_order_cache = dyn.second_order_maps(
+                self.task.velocity_omega, self.task.velocity_zeta, self.task.dt, self.device)
+        return self._second_order_cache
 
     # ------------------------------------------------------------------ observation
     def _select_neighbours(self, uav_distance: torch.Tensor) -> dyn.Neighbours:

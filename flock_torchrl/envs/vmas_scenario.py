@@ -42,10 +42,12 @@ class FlockingScenario(BaseScenario):
         self.given_layouts = kwargs.pop("layouts", None)
         if kwargs:
             raise ValueError(f"unknown FlockingScenario arguments {sorted(kwargs)}")
-        if self.task.velocity_lag != 1 or self.task.command_delay_steps:
+        if self.task.velocity_lag != 1 or self.task.command_delay_steps \
+                or self.task.velocity_omega is not None:
             raise ValueError(f"velocity_lag={self.task.velocity_lag!r}, command_delay_steps="
-                             f"{self.task.command_delay_steps!r}: the VMAS scenario flies the "
-                             "task's instant velocity response only (1.0, 0)")
+                             f"{self.task.command_delay_steps!r}, velocity_omega="
+                             f"{self.task.velocity_omega!r}: the VMAS scenario flies the task's "
+                             "instant velocity response only (1.0, 0, null)")
         t, h = self.task, self.task.arena_half_size
         world = World(batch_dim, device, dt=t.dt, substeps=1, drag=0.0, linear_friction=0.0,
                       angular_friction=0.0, x_semidim=h, y_semidim=h)

@@ -159,12 +159,13 @@ def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
 
 
 def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
-                  delay_steps: int = 0, layouts: int | None = None) -> dict[str, Any]:
+                  delay_steps: int = 0, layouts: int | None = None,
+                  **task_keys: Any) -> dict[str, Any]:
     """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` and
     `delay_steps` of command delay on `layouts` layouts from `cfg.layout_seed` on (null: the
-    fleet's `cfg.layouts`)."""
+    fleet's `cfg.layouts`); `task_keys`: other `TaskConfig` fields (`velocity_omega`, ...)."""
     task = cfg.flight().configs()[1].task().replace(velocity_lag=model_lag,
-                                                    command_delay_steps=delay_steps)
+                                                    command_delay_steps=delay_steps, **task_keys)
     count = cfg.layouts if layouts is None else layouts
     layouts_flown = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(count)])
     loaded = load_policy(variant.policy, task)
@@ -172,6 +173,7 @@ def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
                                  loaded.history_length, loaded.neighbour_history)
     traj = fly_episodes(env, loaded.module, layouts_flown)
     return {"velocity_lag": model_lag, "command_delay_steps": delay_steps, "layouts": count,
+            **task_keys,
             "metrics": evaluate_metrics(traj, task),
             "per_layout_F1": (traj["agents", "status"][:, -1] == 1).float().mean(-1).tolist()}
 
