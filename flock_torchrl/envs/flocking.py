@@ -132,6 +132,7 @@ class FlockingEnv(EnvBase):
         # commanded velocities not yet in effect, oldest first (task.command_delay_steps)
         self.pending_vel = torch.zeros(b, n, self.task.command_delay_steps, 2, device=dev)
         self.accel = torch.zeros(b, n, 2, device=dev)  # dv/dt, with task.velocity_omega
+        self._second_order = None  # its one-step maps, made at the first step
 
     # ------------------------------------------------------------------ seeding and state
     def _set_seed(self, seed: int | None) -> None:
@@ -245,12 +246,12 @@ class FlockingEnv(EnvBase):
             queued = torch.cat((self.pending_vel, vel.unsqueeze(-2)), dim=-2)
             vel, self.pending_vel = queued[..., 0, :], queued[..., 1:, :]
         accel = self.accel
-        if task.velocity_omega is not None:
+        if task.velocity_omega is not None:  # step_vel: what the position moves by
             vel, step_vel, accel = dyn.second_order_response(
                 vel, self.vel, self.accel, self._second_order_maps())
-        elif task.velocity_lag < 1:
-            vel = self.vel + task.velocity_lag * (vel - self.vel)
-        if task.velocity_omega is None:
+        else:
+            if task.velocity_lag < 1:
+                vel = self.vel + task.velocity_lag * (vel - self.vel)
             step_vel = vel
         prev_pos = self.pos
         moving = active.unsqueeze(-1)
@@ -277,10 +278,10 @@ class FlockingEnv(EnvBase):
 
     def _second_order_maps(self) -> tuple[torch.Tensor, torch.Tensor]:
         """`dyn.second_order_maps` of this task, made once."""
-        if getattr(self, "_second_order_cache", None) is None:
-            self._second_order_cache = dyn.second_order_maps(
+        if self._second_order is None:
+            self._second_order = dyn.second_order_maps(
                 self.task.velocity_omega, self.task.velocity_zeta, self.task.dt, self.device)
-        return self._second_order_cache
+        return self._second_order
 
     # ------------------------------------------------------------------ observation
     def _select_neighbours(self, uav_distance: torch.Tensor) -> dyn.Neighbours:
