@@ -1,0 +1,7 @@
+- policies=['main_seed0=results/recipes/bcddpg_c256pp_margin25_seed0_best.pt','main_ft_lag200_seed0=results/twin/scratch/bcddpg_main_twin_lag200_seed0_best.pt','main_ft_so_seed0=results/twin/scratch/bcddpg_main_twin_so_seed0_best.pt']
+- n_obstacles=[6]
+- episodes=200
+- batch_size=200
+- +task.velocity_omega=15.9
+- +task.velocity_zeta=0.41
+- save_trajectories=false

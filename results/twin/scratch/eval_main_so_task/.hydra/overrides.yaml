@@ -1,0 +1,5 @@
+- policies=['main_ft_so_seed0=results/twin/scratch/bcddpg_main_twin_so_seed0_best.pt']
+- n_obstacles=[6]
+- episodes=200
+- batch_size=200
+- save_trajectories=false

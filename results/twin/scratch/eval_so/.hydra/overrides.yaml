@@ -1,0 +1,7 @@
+- policies=['src552k_seed2=results/twin/rates/bcddpg_src552k_seed2_best.pt','ft_lag200_intended_seed2=results/twin/scratch/bcddpg_twin_lag200_intended_seed2_best.pt','ft_so_seed2=results/twin/scratch/bcddpg_twin_so_seed2_best.pt']
+- n_obstacles=[6]
+- episodes=200
+- batch_size=200
+- +task.velocity_omega=15.9
+- +task.velocity_zeta=0.41
+- save_trajectories=false

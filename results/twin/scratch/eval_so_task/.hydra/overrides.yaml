@@ -1,0 +1,5 @@
+- policies=['ft_so_seed2=results/twin/scratch/bcddpg_twin_so_seed2_best.pt']
+- n_obstacles=[6]
+- episodes=200
+- batch_size=200
+- save_trajectories=false
