@@ -1,12 +1,12 @@
-"""Does a second-order velocity response predict the fleet at every horizon, where the
+"""Does a second-order velocity response predict the fleet's UAVs at every horizon, where the
 first-order lag fits one horizon at a time?
 
 The model, per axis, in task units and task seconds: dv/dt = w, dw/dt = omega^2 (c - v) -
 2 zeta omega w, under the set-point c in effect at the UAV (`CommandLog`), from a telemetry
-sample's position and velocity and, for w, its velocity's derivative from the two samples before. It is
-fitted (omega, zeta) on the first half of the twin report's calibration flights
-(`conf/twin/report.yaml`: apf_spread, perfect links, lockstep) to the prediction error summed over
-1, 2, 4 and 8 steps ahead, and its error over the task model's is printed on the second half at
+sample's position and velocity and, for w, its velocity's derivative from the two samples
+before. It is fitted (omega, zeta) on the first half of the twin report's calibration flights
+(`conf/twin/report.yaml`: apf_spread, perfect links, lockstep) to the prediction error summed
+over 1, 2, 4 and 8 steps ahead, and its error over the task model's is printed on the second half at
 each horizon, beside the first-order lag fitted one and 4 steps ahead and the measured velocity
 held (`results/twin/calibration_dead_time.json` has the lag with dead times); then both models
 fitted at each horizon alone. Only the spans a UAV was commanded all through count
