@@ -19,7 +19,7 @@ from flock_torchrl import CONF_DIR
 from flock_torchrl.config import TRAINING_SEED_LIMIT
 from flock_torchrl.dynamics import observation_sizes
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
-from flock_torchrl.fields import check_fields, instance_values
+from flock_torchrl.fields import check_fields, instance_values, reports_errors
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import POLICY_NAMES, make_policy
 from flock_torchrl.report import plot_metrics_vs_obstacles, plot_scene_trajectories, write_report
@@ -296,6 +296,7 @@ def config_from_hydra(cfg: DictConfig) -> EvalConfig:
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="eval")
+@reports_errors(EvalConfigError, TaskConfigError)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
 import types
 import typing
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 
 def field_problems(cls: type, values: dict[str, Any], prefix: str = "",
@@ -99,3 +101,19 @@ def _describe(hint: Any, finite: bool) -> str:
     if origin is dict or hint is dict:
         return "a mapping"
     return getattr(hint, "__name__", str(hint))
+
+
+def reports_errors(*errors: type[Exception]) -> Callable[[Callable], Callable]:
+    """A command's `main` with any of `errors` printed as one `<prog>: error: ...` line and exit
+    status 2, as argparse ends on a bad flag, instead of a traceback (under `hydra.main`, put it
+    below: the error is the job's)."""
+    def decorate(main: Callable) -> Callable:
+        @functools.wraps(main)
+        def wrapped(*args, **kwargs):
+            try:
+                return main(*args, **kwargs)
+            except errors as error:
+                print(f"{Path(sys.argv[0]).name}: error: {error}", file=sys.stderr)
+                raise SystemExit(2) from None
+        return wrapped
+    return decorate

@@ -11,9 +11,11 @@ from omegaconf import DictConfig
 from flock_torchrl import CONF_DIR
 from flock_torchrl.checkpoint import (find_checkpoint, init_networks, read_saved_config, restore,
                                       run_folder)
-from flock_torchrl.config import (TrainConfig, check_resume_overrides, resumed_config,
-                                  train_config_from_hydra)
+from flock_torchrl.config import (TrainConfig, TrainConfigError, check_resume_overrides,
+                                  resumed_config, train_config_from_hydra)
 from flock_torchrl.experiment import STOP_SIGNALS, Experiment
+from flock_torchrl.fields import reports_errors
+from flock_torchrl.task import TaskConfigError
 
 
 def run(cfg: TrainConfig, run_dir: Path) -> dict:
@@ -44,6 +46,7 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+@reports_errors(TrainConfigError, TaskConfigError)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -117,6 +117,11 @@ def test_flock_eval_check_only_loads_the_policies_and_flies_nothing(tmp_path):
     missing = tmp_path / "no_such_run"
     result = check(f"policies=[apf_tight,{missing}]")
     assert result.returncode != 0 and str(missing) in result.stderr
+    # a bad setting: one line that names it, no traceback
+    result = check("episodes=0")
+    assert result.returncode == 2
+    assert "evaluate.py: error: episodes=0 must be >= 1" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_policies_under_several_seeds_are_summarized_over_seeds():

@@ -731,7 +731,8 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
                               "experiment.total_frames=2048", "threads=1",
                               f"hydra.run.dir={tmp_path / 'refused'}"],  # not the repo's outputs/
                              capture_output=True, text=True, timeout=120)
-    assert refused.returncode != 0
+    assert refused.returncode == 2  # one line that names the setting, no traceback
+    assert "train.py: error: resume=" in refused.stderr and "Traceback" not in refused.stderr
     assert "['experiment.total_frames=2048'] would be ignored" in refused.stderr
     assert find_checkpoint(run_dir) == latest
     # a resume keeps its Hydra record inside the run, not in a new folder beside it

@@ -9,20 +9,17 @@ with a message that names it. Unknown keys are errors too.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import inspect
-import sys
 import typing
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 import yaml
 
-from flock_torchrl.fields import check_fields
+from flock_torchrl.fields import check_fields, reports_errors
 from flock_torchrl.twin.scale import TwinConfigError
 
 T = TypeVar("T")
-R = TypeVar("R")
 
 
 def parse_overrides(overrides: list[str]) -> dict[str, Any]:
@@ -121,14 +118,5 @@ def run_until_stopped(process, ports_key: str) -> dict:
     return process.run()
 
 
-def reports_config_errors(main: Callable[..., R]) -> Callable[..., R]:
-    """`main` of a twin command, with a `TwinConfigError` printed as one `<prog>: error: ...`
-    line and exit status 2, as argparse ends on a bad flag, instead of a traceback."""
-    @functools.wraps(main)
-    def wrapped(*args, **kwargs):
-        try:
-            return main(*args, **kwargs)
-        except TwinConfigError as error:
-            print(f"{Path(sys.argv[0]).name}: error: {error}", file=sys.stderr)
-            raise SystemExit(2) from None
-    return wrapped
+# `main` of a twin command, with a `TwinConfigError` as one `<prog>: error: ...` line, exit 2
+reports_config_errors = reports_errors(TwinConfigError)
