@@ -19,7 +19,7 @@ from dataclasses import fields
 import yaml
 
 from flock_torchrl.results import write_json_atomic
-from flock_torchrl.twin.calibration import fit_velocity_lag, prediction_error, sample_pairs
+from flock_torchrl.twin.calibration import commanded_pairs, fit_velocity_lag, prediction_error
 from flock_torchrl.twin.report import ReportConfig, calibration_records
 
 DEAD_TIMES = (0, 0.5, 1, 1.5, 2, 3)
@@ -34,14 +34,14 @@ def main(out: str | None = None) -> None:
     samples, logs, dt = calibration_records(cfg)
 
     def pairs_at(horizon: int, dead: float):
-        out = []
-        for uav, uav_samples in samples.items():
-            log = copy.copy(logs[uav])
-            log.delay += dead * dt
-            out += [(a, b, log) for a, b in sample_pairs(uav_samples, horizon * dt, dt / 2)
-                    if logs[uav].first_effective <= a.t
-                    and b.t <= logs[uav].commanded_until(dt)]  # the same pairs for every d
-        return sorted(out, key=lambda p: p[0].t)
+        delayed = {}
+        for uav, log in logs.items():
+            delayed[uav] = copy.copy(log)
+            delayed[uav].delay += dead * dt
+        # chosen with the logs as flown, so the same pairs for every d
+        pairs = [(a, b, delayed[uav]) for uav, uav_samples in samples.items() for a, b, _ in
+                 commanded_pairs({uav: uav_samples}, {uav: logs[uav]}, dt, horizon)]
+        return sorted(pairs, key=lambda p: p[0].t)
 
     rows = []
     for dead in DEAD_TIMES:

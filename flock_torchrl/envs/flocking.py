@@ -245,7 +245,6 @@ class FlockingEnv(EnvBase):
         if task.command_delay_steps:
             queued = torch.cat((self.pending_vel, vel.unsqueeze(-2)), dim=-2)
             vel, self.pending_vel = queued[..., 0, :], queued[..., 1:, :]
-        accel = self.accel
         if task.velocity_omega is not None:  # step_vel: what the position moves by
             vel, step_vel, accel = dyn.second_order_response(
                 vel, self.vel, self.accel, self._second_order_maps())
@@ -266,7 +265,8 @@ class FlockingEnv(EnvBase):
         stopped = (status != dyn.FLYING).unsqueeze(-1)
         self.pos, self.heading, self.status = pos, torch.where(active, heading, self.heading), status
         self.vel = torch.where(stopped, torch.zeros_like(vel), vel)
-        self.accel = torch.where(stopped | ~moving, torch.zeros_like(accel), accel)
+        if task.velocity_omega is not None:  # else accel stays zero
+            self.accel = torch.where(stopped | ~moving, torch.zeros_like(accel), accel)
         self.has_collided = self.has_collided | collisions.any
         self.step_count = self.step_count + 1
         selected = self._select_neighbours(uav_distance)

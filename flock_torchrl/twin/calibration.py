@@ -152,10 +152,7 @@ def calibrate(samples: dict[int, list[Sample]], logs: dict[int, CommandLog], dt:
     first half (in time) of the samples; on the second half, both models' errors at that
     horizon and at one step (the next sample, about dt later). Only spans the UAV was commanded
     all through count (`commanded_pairs`)."""
-    def pairs_at(horizon):
-        return commanded_pairs(samples, logs, dt, horizon)
-
-    fit_on = pairs_at(horizon_steps)
+    fit_on = commanded_pairs(samples, logs, dt, horizon_steps)
     if len(fit_on) < min_pairs:
         raise ValueError(f"{len(fit_on)} usable sample pairs; calibration needs {min_pairs}")
     split = fit_on[len(fit_on) // 2][0].t
@@ -166,7 +163,7 @@ def calibrate(samples: dict[int, list[Sample]], logs: dict[int, CommandLog], dt:
     for name, horizon in {"one_step": 1, f"{horizon_steps}_steps": horizon_steps}.items():
         if horizon == 1 and name != "one_step":
             continue
-        test = [p for p in pairs_at(horizon) if p[0].t >= split]
+        test = [p for p in commanded_pairs(samples, logs, dt, horizon) if p[0].t >= split]
         before, after = prediction_error(test, 1.0, dt), prediction_error(test, alpha, dt)
         result[name] = {"pairs": len(test), "task_model": before, "calibrated": after,
                         "ratio": after / before if before > 0 else None}
