@@ -47,17 +47,23 @@ def force_mode_velocity(action: torch.Tensor, vel: torch.Tensor, heading: torch.
     return direction * speed[..., None], new_heading
 
 
-def second_order_maps(omega: float, zeta: float, dt: float,
-                      device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
-    """Exact one-step maps of dv/dt = w, dw/dt = omega^2 (c - v) - 2 zeta omega w under a
+def second_order_exp(omega: float, zeta: float, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact maps over `dt` of dv/dt = w, dw/dt = omega^2 (c - v) - 2 zeta omega w under a
     constant set-point c, with x = v - c: (x, w) after dt is Phi (x, w), and the mean of x over
-    the step is the first row of Mean (x, w) (`[2, 2]` each, from the exponential of the
+    dt is the first row of Mean (x, w) (`[2, 2]` float64 each, from the exponential of the
     augmented system)."""
     a = torch.tensor([[0.0, 1.0], [-omega ** 2, -2 * zeta * omega]], dtype=torch.float64)
     augmented = torch.zeros(4, 4, dtype=torch.float64)
     augmented[:2, :2], augmented[:2, 2:] = a * dt, torch.eye(2, dtype=torch.float64) * dt
     exp = torch.linalg.matrix_exp(augmented)
-    return exp[:2, :2].float().to(device), (exp[:2, 2:] / dt).float().to(device)
+    return exp[:2, :2], exp[:2, 2:] / dt
+
+
+def second_order_maps(omega: float, zeta: float, dt: float,
+                      device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """`second_order_exp` of one task step as float32 on `device`."""
+    phi, mean = second_order_exp(omega, zeta, dt)
+    return phi.float().to(device), mean.float().to(device)
 
 
 def second_order_response(command: torch.Tensor, vel: torch.Tensor, accel: torch.Tensor,

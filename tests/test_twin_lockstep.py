@@ -51,9 +51,11 @@ def test_latency_and_loss_reach_the_twin_as_configured():
 
 
 def test_online_calibration_at_least_halves_the_prediction_error():
-    result = fly(LockstepFlight(n_agents=6, max_steps=100, layout_seed=2,
-                                twin={"calibrate_after_steps": 40}))
-    twin = result["twin"]
+    flights = {model: fly(LockstepFlight(n_agents=6, max_steps=100, layout_seed=2,
+                                         twin={"calibrate_after_steps": 40,
+                                               "calibration_model": model}))["twin"]
+               for model in ("lag", "second_order")}
+    twin = flights["lag"]
     assert twin["events"].get("calibrated") == 1
     assert 0.01 < twin["velocity_lag"] < 0.5
     assert twin["calibration"]["one_step"]["ratio"] < 0.5  # held out within the first 40 steps
@@ -61,6 +63,17 @@ def test_online_calibration_at_least_halves_the_prediction_error():
     pooled = twin["prediction_error"]
     assert pooled["digital_model"]["count"] > 6 * 40
     assert pooled["digital_model"]["mean"] < 0.5 * pooled["task_model"]["mean"]
+    # the second-order response: the vehicle's underdamped one (about 8 per second, zeta 0.4
+    # measured), fitted 1-8 steps ahead, predicts the samples after the fit 4x better than the lag
+    twin = flights["second_order"]
+    assert twin["events"].get("calibrated") == 1
+    assert twin["velocity_lag"] == 1.0
+    assert 5.0 < twin["velocity_omega"] < 12.0 and 0.2 < twin["velocity_zeta"] < 0.7
+    assert twin["calibration"]["one_step"]["ratio"] < 0.05
+    assert twin["calibration"]["8_steps"]["ratio"] < 0.5
+    second = twin["prediction_error"]
+    assert second["digital_model"]["count"] == pooled["digital_model"]["count"]
+    assert second["digital_model"]["mean"] < 0.25 * pooled["digital_model"]["mean"]
 
 
 def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_arrives():
@@ -69,7 +82,10 @@ def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_ar
     link = LinkConfig(latency_s=0.1)
     errors = {}
     for name, twin in (("filter", {"velocity_lag": 0.09}),
-                       ("model", {"velocity_lag": 0.09, "predict_with_model": True})):
+                       ("model", {"velocity_lag": 0.09, "predict_with_model": True}),
+                       # the online fit of this vehicle at this scale (above)
+                       ("second_order", {"velocity_omega": 7.44, "velocity_zeta": 0.44,
+                                         "predict_with_model": True})):
         result = fly(LockstepFlight(**SHORT, uplink=link, downlink=link, twin=twin))
         true = result["trajectory"]["agents", "pos"][0]  # [T + 1, N, 2], one row per task step
         gaps = []
@@ -79,6 +95,7 @@ def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_ar
                 gaps.append(float(np.linalg.norm(np.array(tick["pos"][i]) - true[arrival, i].numpy())))
         errors[name] = float(np.mean(gaps))
     assert errors["model"] < 0.5 * errors["filter"], errors
+    assert errors["second_order"] < 0.5 * errors["model"], errors
 
 
 def test_the_report_compares_digital_model_and_fleet(tmp_path):
@@ -148,6 +165,13 @@ def test_bad_twin_calibration_settings_are_named():
         fly(LockstepFlight(**SHORT, twin={"velocity_lag": 1.5}))
     with pytest.raises(TwinConfigError, match="calibrate_after_steps"):
         fly(LockstepFlight(**SHORT, twin={"calibrate_after_steps": -1}))
+    for twin, named in (({"velocity_omega": -1.0}, "twin.velocity_omega=-1.0 must be null or"),
+                        ({"velocity_zeta": float("nan")}, "twin.velocity_zeta=nan"),
+                        ({"velocity_omega": 8.0, "velocity_lag": 0.5},
+                         "twin.velocity_lag=0.5 must be 1 with twin.velocity_omega=8.0"),
+                        ({"calibration_model": "cubic"}, "twin.calibration_model='cubic'")):
+        with pytest.raises(TwinConfigError, match=named):
+            fly(LockstepFlight(**SHORT, twin=twin))
 
 
 @pytest.mark.parametrize("source", ["run", "learner_state"])

@@ -241,3 +241,84 @@ def test_calibration_recovers_a_known_velocity_lag():
         assert result[horizon]["calibrated"] < 1e-4 * result[horizon]["task_model"]
     with pytest.raises(ValueError, match="calibration needs"):
         calibrate({0: samples[0][:5]}, {0: logs[0]}, dt)
+
+
+def second_order_telemetry(omega: float, zeta: float, dt: float, fine: int = 400):
+    """Telemetry of three UAVs under an underdamped response (2 samples per step, a random
+    set-point each step; UAV 2 no longer commanded after step 60, braked to rest)."""
+    from flock_torchrl.twin.calibration import CommandLog, Sample
+
+    rng = np.random.default_rng(0)
+    samples, logs = {}, {}
+    for uav in range(3):
+        pos, vel, accel, log, record = np.zeros(2), np.zeros(2), np.zeros(2), CommandLog(), []
+        for k in range(120):
+            commanded = uav < 2 or k < 60
+            if commanded:
+                log.add(k * dt, rng.uniform(-0.3, 0.3, 2))
+            for j in range(fine):  # semi-implicit Euler, fine enough to stand for the vehicle
+                if j % (fine // 2) == 0:
+                    record.append(Sample(k * dt + j * dt / fine, pos.copy(), vel.copy()))
+                target = log.commands[-1] if commanded else np.zeros(2)
+                accel = accel + dt / fine * (omega ** 2 * (target - vel)
+                                             - 2 * zeta * omega * accel)
+                vel = vel + dt / fine * accel
+                pos = pos + dt / fine * vel
+        samples[uav], logs[uav] = record, log
+    return samples, logs
+
+
+def test_second_order_calibration_recovers_a_known_response():
+    """The fit finds omega and zeta within 5 % (w from a three-point difference of samples a
+    half step apart limits it), predicts 10x better than the task's model at 1-8 steps on the
+    held-out half, and leaves the uncommanded UAV's braking out."""
+    from flock_torchrl.twin.calibration import (calibrate, fitted_model, second_order_pairs,
+                                                set_accelerations)
+
+    omega, zeta, dt = 15.0, 0.4, 0.05
+    samples, logs = second_order_telemetry(omega, zeta, dt)
+    result = calibrate(samples, logs, dt, model="second_order")
+    assert (result["omega"], result["zeta"]) == pytest.approx((omega, zeta), rel=0.05)
+    assert fitted_model(result).task_keys() == {"velocity_lag": 1.0,
+                                                "velocity_omega": result["omega"],
+                                                "velocity_zeta": result["zeta"]}
+    for horizon in ("one_step", "2_steps", "4_steps", "8_steps"):
+        assert result[horizon]["calibrated"] < 0.1 * result[horizon]["task_model"]
+    lag = calibrate(samples, logs, dt, horizon_steps=4)
+    assert lag["model"] == "lag"
+    assert result["4_steps"]["calibrated"] < 0.3 * lag["4_steps"]["calibrated"]
+    set_accelerations(samples, dt)
+    assert samples[0][0].accel is None and samples[0][1].accel is None
+    assert samples[0][2].accel is not None
+    one, eight = (second_order_pairs(samples, logs, dt, h) for h in (1, 8))
+    assert all(a.t < 60 * dt for a, _, log in one if log is logs[2])
+    assert all(b.t <= 61 * dt + 1e-9 for _, b, log in eight if log is logs[2])
+    with pytest.raises(ValueError, match="'third_order' must be one of"):
+        calibrate(samples, logs, dt, model="third_order")
+
+
+def test_second_order_prediction_flies_as_flocking_env():
+    """`predict` with the second-order model carries a UAV through set-points held over whole
+    task steps as FlockingEnv's second-order response does, from the same velocity and dv/dt."""
+    from flock_torchrl.twin.calibration import CommandLog, VelocityModel, predict_motion
+
+    model = VelocityModel(omega=15.9, zeta=0.41)
+    env = FlockingEnv(num_envs=1, n_agents=2, n_obstacles=0, seed=0)
+    env = FlockingEnv(num_envs=1, task=env.task.replace(**model.task_keys()), seed=0)
+    task = env.task
+    td = env.reset()
+    pos0, vel0 = env.pos[0, 0].double().numpy(), env.vel[0, 0].double().numpy()
+    log = CommandLog()
+    for k in range(5):
+        action = torch.tensor([[[0.4 - 0.2 * k, 0.3 * (-1) ** k]] * 2])
+        command = dyn.heading_mode_velocity(action, env.heading, task.v_min, task.v_max,
+                                            task.theta_max)[0][0, 0]
+        log.add(k * task.dt, command.double().numpy())
+        td = env.step(td.set(("agents", "action"), action))["next"]
+    pos, vel, accel = predict_motion(pos0, vel0, 0.0, 5 * task.dt, log, model, task.dt)
+    assert pos == pytest.approx(env.pos[0, 0].double().numpy(), abs=1e-5)
+    assert vel == pytest.approx(env.vel[0, 0].double().numpy(), abs=1e-5)
+    assert accel == pytest.approx(env.accel[0, 0].double().numpy(), abs=1e-3)
+    assert np.abs(accel).max() > 0.1  # the response is still moving
+    with pytest.raises(ValueError, match="omega=15.9 must be .* with alpha 1"):
+        VelocityModel(alpha=0.5, omega=15.9)

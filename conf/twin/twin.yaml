@@ -23,8 +23,11 @@ out_dir: null            # events.jsonl, ticks.jsonl, summary.json (null: nothin
 ready_file: null         # {"ports": [...]} written once the sockets are bound
 velocity_lag: 1.0        # the digital model's velocity response per task step (1: the task's instant one;
                          # < 1: FlockingEnv's first-order lag, e.g. a calibration's fit)
-calibrate_after_steps: 0 # fit velocity_lag to the telemetry after this many control steps (0: never)
-calibration_horizon_steps: 1 # ... minimising the prediction error this many task steps ahead
+velocity_omega: null     # the second-order response instead (per task second; velocity_lag must be 1)
+velocity_zeta: 0.41      # ... its damping
+calibrate_after_steps: 0 # fit the digital model to the telemetry after this many control steps (0: never)
+calibration_model: lag   # ... lag: velocity_lag | second_order: velocity_omega and velocity_zeta
+calibration_horizon_steps: 1 # the lag's fit minimises the prediction error this many task steps ahead
 predict_with_model: false # mirror each UAV where the digital model puts it when the next set-point
                          # arrives (half the TIMESYNC round trip on), under the set-points in flight;
                          # false: the Kalman filter's constant-velocity estimate at the present

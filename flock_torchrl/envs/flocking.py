@@ -15,7 +15,7 @@ from flock_torchrl.task import TaskConfig, TaskConfigError
 
 LAYOUT_KEYS = ("target_pos", "obstacle_pos", "obstacle_radius", ("agents", "pos"))
 # taken from the tensordict too by reset(td, set_state=True, set_motion=True), where present
-MOTION_KEYS = (("agents", "vel"), ("agents", "heading"), ("agents", "status"))
+MOTION_KEYS = (("agents", "vel"), ("agents", "heading"), ("agents", "status"), ("agents", "accel"))
 
 
 class FlockingEnv(EnvBase):
@@ -27,8 +27,8 @@ class FlockingEnv(EnvBase):
     `"obstacle_pos"`, `"obstacle_radius"`, `"step_count"`). `reset(td, set_state=True)` starts the
     episodes from the layout in `td`; `"_reset"` `[B, 1]` restarts only the flagged episodes.
     `reset(td, set_state=True, set_motion=True)` also takes the `MOTION_KEYS` that `td` holds
-    (velocity, heading, status) instead of the start values: a mid-flight state, as the digital
-    twin's mirror needs.
+    (velocity, heading, status, and dv/dt for `task.velocity_omega`) instead of the start values:
+    a mid-flight state, as the digital twin's mirror needs.
 
     Args:
         num_envs: B, episodes stepped at once.

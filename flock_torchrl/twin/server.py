@@ -15,7 +15,10 @@ Safety: a UAV whose newest sample is older than `stale_after_s` is stale and get
 velocity. Events (`stale`, `recovered`, `desync`, `resynced`, `malformed_packet`,
 `out_of_order_sample`, `foreign_system`, `fleet_clock_reset`, `status`) go to `events.jsonl`.
 After each step the mirror is stepped with the same actions: its prediction of the next state
-against the next estimate is the digital model's one-step error (`model_error`).
+against the next estimate is the digital model's one-step error (`model_error`). The mirror's
+velocity response is the digital model's (`velocity_lag`, or `velocity_omega` and
+`velocity_zeta`), fitted to the telemetry in flight with `calibrate_after_steps`
+(calibration.py).
 
 With `engage_offboard` (for PX4 vehicles, protocol.py) the twin arms each UAV it streams
 set-points to and switches it to OFFBOARD, again every `engage_retry_s` while its HEARTBEAT
@@ -47,7 +50,9 @@ from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
-from flock_torchrl.twin.calibration import CommandLog, Sample, calibrate, predict
+from flock_torchrl.twin.calibration import (MODELS, CommandLog, Sample, VelocityModel,
+                                            accel_from_history, calibrate, fitted_model,
+                                            predict, predict_motion)
 from flock_torchrl.twin.config import config_from_cli, reports_config_errors, run_until_stopped
 from flock_torchrl.twin.continual import ContinualConfig, ContinualLearner
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
@@ -89,9 +94,15 @@ class TwinConfig:
     out_dir: str | None = None  # events.jsonl, ticks.jsonl (as it goes), summary.json (each s)
     ready_file: str | None = None  # {"ports": [...]} written once the sockets are bound
     velocity_lag: float = 1.0  # the digital model's velocity response (1: the task's instant one)
-    calibrate_after_steps: int = 0  # fit velocity_lag to the telemetry after this many control
-    # steps and use it from then on (0: never)
-    calibration_horizon_steps: int = 1  # the fit minimises the prediction error this far ahead
+    velocity_omega: float | None = None  # the second-order response instead (per task second;
+    # velocity_lag must be 1; null: none)
+    velocity_zeta: float = 0.41  # ... its damping
+    calibrate_after_steps: int = 0  # fit the digital model to the telemetry after this many
+    # control steps and use it from then on (0: never)
+    calibration_model: str = "lag"  # what the fit fits: lag (velocity_lag) | second_order
+    # (velocity_omega and velocity_zeta, 1-8 steps ahead)
+    calibration_horizon_steps: int = 1  # the lag's fit minimises the prediction error this far
+    # ahead (task steps)
     predict_with_model: bool = False  # mirror each UAV where the digital model puts it when the
     # next set-point reaches it (under the set-points in flight); False: the filter's estimate now
     engage_offboard: bool = False  # central mode: arm PX4 UAVs and switch them to OFFBOARD
@@ -128,6 +139,18 @@ class TwinConfig:
             finite_positive(f"twin.{name}", getattr(self, name))
         require(isinstance(self.velocity_lag, (int, float)) and 0 < self.velocity_lag <= 1,
                 f"twin.velocity_lag={self.velocity_lag!r} must be in (0, 1]")
+        require(self.velocity_omega is None or (isinstance(self.velocity_omega, (int, float))
+                                                and math.isfinite(self.velocity_omega)
+                                                and self.velocity_omega > 0),
+                f"twin.velocity_omega={self.velocity_omega!r} must be null or a finite number > 0")
+        require(isinstance(self.velocity_zeta, (int, float)) and math.isfinite(self.velocity_zeta)
+                and self.velocity_zeta >= 0,
+                f"twin.velocity_zeta={self.velocity_zeta!r} must be a finite number >= 0")
+        require(self.velocity_omega is None or self.velocity_lag == 1,
+                f"twin.velocity_lag={self.velocity_lag!r} must be 1 with twin.velocity_omega="
+                f"{self.velocity_omega!r} (one velocity response)")
+        require(self.calibration_model in MODELS,
+                f"twin.calibration_model={self.calibration_model!r} must be one of {MODELS}")
         require(isinstance(self.calibrate_after_steps, int) and self.calibrate_after_steps >= 0,
                 f"twin.calibrate_after_steps={self.calibrate_after_steps!r} must be an int >= 0")
         require(isinstance(self.calibration_horizon_steps, int)
@@ -216,7 +239,7 @@ class TwinServer:
         self.history = NeighbourWindow(self.policy.neighbour_history if self.policy else "frames",
                                        self.policy.history_length if self.policy else 1,
                                        self.task)
-        self.velocity_lag = cfg.velocity_lag
+        self.model = VelocityModel(cfg.velocity_lag, cfg.velocity_omega, cfg.velocity_zeta)
         self.calibration: dict[str, Any] | None = None
         self.mirror = self._make_mirror()
         start = self.layout["agents", "pos"][0]
@@ -259,7 +282,7 @@ class TwinServer:
     def _make_mirror(self) -> FlockingEnv:
         # the link's delays are the twin's to predict across (predict_with_model), not the
         # mirror's to queue: it is reset to the estimated state every tick
-        mirror = FlockingEnv(num_envs=1, task=self.task.replace(velocity_lag=self.velocity_lag,
+        mirror = FlockingEnv(num_envs=1, task=self.task.replace(**self.model.task_keys(),
                                                                 command_delay_steps=0))
         # a mid-flight mirror state may hold arrived or collided UAVs, or none flying
         mirror._allow_done_after_reset = True
@@ -379,6 +402,7 @@ class TwinServer:
         """Keep the sample; while the UAV is commanded and the digital model is not the task's
         (calibrated or configured), score both models' prediction of it from the previous one."""
         last = uav.samples_log[-1] if uav.samples_log else None
+        sample.accel = accel_from_history(uav.samples_log[-2:] + [sample], self.task.dt)
         uav.samples_log.append(sample)
         self._log_record({"kind": "sample", "uav": uav.index, "t": sample.t,
                           "pos": sample.pos.tolist(), "vel": sample.vel.tolist()})
@@ -386,10 +410,11 @@ class TwinServer:
         if last is None or last.t < log.first_effective \
                 or not 0 < sample.t - last.t <= 4 * self.task.dt or uav.status != dyn.FLYING:
             return
-        if self.velocity_lag == 1:  # the digital model is the task's: nothing to compare
+        if self.model.is_task_model:  # the digital model is the task's: nothing to compare
             return
-        for name, alpha in (("task_model", 1.0), ("digital_model", self.velocity_lag)):
-            predicted, _ = predict(last.pos, last.vel, last.t, sample.t, log, alpha, self.task.dt)
+        for name, model in (("task_model", 1.0), ("digital_model", self.model)):
+            predicted, _ = predict(last.pos, last.vel, last.t, sample.t, log, model, self.task.dt,
+                                   last.accel)
             uav.prediction_errors[name].append(float(np.linalg.norm(predicted - sample.pos)))
 
     def _log_record(self, row: dict[str, Any]) -> None:
@@ -397,16 +422,17 @@ class TwinServer:
             self._telemetry_file.write(json.dumps(row) + "\n")
 
     def _calibrate(self) -> None:
-        """Fit the digital model's velocity lag to the telemetry so far and use it."""
+        """Fit the digital model (`calibration_model`) to the telemetry so far and use it."""
         try:
             result = calibrate({u.index: u.samples_log for u in self.uavs},
                                {u.index: u.commands_log for u in self.uavs}, self.task.dt,
-                               self.cfg.calibration_horizon_steps)
+                               self.cfg.calibration_horizon_steps,
+                               model=self.cfg.calibration_model)
         except ValueError as error:
             self.events.log("calibration_failed", reason=str(error))
             return
         self.calibration = result
-        self.velocity_lag = result["alpha"]
+        self.model = fitted_model(result)
         self.mirror = self._make_mirror()
         self.events.log("calibrated", **{k: round(v, 6) if isinstance(v, float) else v
                                          for k, v in result.items()})
@@ -420,28 +446,37 @@ class TwinServer:
     def _mirror_state(self, now: float) -> TensorDict:
         start_pos = self.layout["agents", "pos"][0]
         speed = self.task.start_speed_fraction * self.task.v_max
-        pos, vel = [], []
+        pos, vel, accel = [], [], []
         for uav in self.uavs:
+            # dv/dt of the newest sample (the second-order model's; zero when not known)
+            newest = uav.samples_log[-1].accel if uav.samples_log else None
+            w = np.zeros(2) if newest is None else newest
             if uav.track.time is None:  # never heard: the layout's start state
                 pos.append(start_pos[uav.index].double().numpy())
                 vel.append(speed * np.array([math.cos(uav.heading), math.sin(uav.heading)]))
+                w = np.zeros(2)
             elif uav.stale:  # the fleet holds it: last estimate, at rest
                 pos.append(uav.track.x[:2].copy())
                 vel.append(np.zeros(2))
+                w = np.zeros(2)
             elif self.cfg.predict_with_model and uav.commands_log.times:
                 t0 = uav.track.time
                 t1 = self.scale.to_task_time(now) + uav.commands_log.delay
-                p, v = predict(uav.track.x[:2], uav.track.x[2:], t0, t1, uav.commands_log,
-                               self.velocity_lag, self.task.dt)
+                p, v, w = predict_motion(uav.track.x[:2], uav.track.x[2:], t0, t1,
+                                         uav.commands_log, self.model, self.task.dt, newest)
                 pos.append(p)
                 vel.append(v)
             else:
                 x, _ = uav.track.predict(self.scale.to_task_time(now))
                 pos.append(x[:2])
                 vel.append(x[2:])
+            accel.append(w)
         td = self.layout.clone()
         td.set(("agents", "pos"), torch.as_tensor(np.stack(pos), dtype=torch.float32)[None])
         td.set(("agents", "vel"), torch.as_tensor(np.stack(vel), dtype=torch.float32)[None])
+        if self.model.omega is not None:  # the mirror's second-order response starts from it
+            td.set(("agents", "accel"),
+                   torch.as_tensor(np.stack(accel), dtype=torch.float32)[None])
         td.set(("agents", "heading"), torch.tensor([[u.heading for u in self.uavs]]))
         td.set(("agents", "status"), torch.tensor([[u.status for u in self.uavs]]))
         return td
@@ -644,7 +679,8 @@ class TwinServer:
         pooled = {k: stats([e for u in self.uavs for e in u.prediction_errors[k]])
                   for k in ("task_model", "digital_model")}
         return {"mode": self.cfg.mode, "policy": self.cfg.policy, "run_s": self.now(),
-                "velocity_lag": self.velocity_lag, "calibration": self.calibration,
+                "velocity_lag": self.model.alpha, "velocity_omega": self.model.omega,
+                "velocity_zeta": self.model.zeta, "calibration": self.calibration,
                 "continual": self.learner.summary() if self.learner is not None else None,
                 "prediction_error": pooled,
                 "ticks": len(self.ticks), "events": dict(self.events.counts),
