@@ -50,10 +50,11 @@ def test_latency_and_loss_reach_the_twin_as_configured():
     assert all(u["max_command_age_s"] >= 0.1 for u in result["twin"]["uavs"])
 
 
-def test_online_calibration_at_least_halves_the_prediction_error():
+def test_online_calibration_at_least_halves_the_prediction_error(tmp_path, capsys):
     flights = {model: fly(LockstepFlight(n_agents=6, max_steps=100, layout_seed=2,
                                          twin={"calibrate_after_steps": 40,
-                                               "calibration_model": model}))["twin"]
+                                               "calibration_model": model,
+                                               "out_dir": str(tmp_path / model)}))["twin"]
                for model in ("lag", "second_order")}
     twin = flights["lag"]
     assert twin["events"].get("calibrated") == 1
@@ -74,6 +75,14 @@ def test_online_calibration_at_least_halves_the_prediction_error():
     second = twin["prediction_error"]
     assert second["digital_model"]["count"] == pooled["digital_model"]["count"]
     assert second["digital_model"]["mean"] < 0.25 * pooled["digital_model"]["mean"]
+    # the flight's record refitted offline, on all its samples
+    from flock_torchrl.twin.calibration import main
+
+    capsys.readouterr()
+    main([str(tmp_path / "second_order" / "telemetry.jsonl"), "--model", "second_order"])
+    offline = json.loads(capsys.readouterr().out)
+    assert offline["model"] == "second_order" and 5.0 < offline["omega"] < 12.0
+    assert offline["one_step"]["pairs"] > second["digital_model"]["count"] / 2
 
 
 def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_arrives():
