@@ -151,6 +151,28 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
         tmp_path / "report.md").read_text()
 
 
+def test_the_report_calibrates_and_flies_the_second_order_model(tmp_path):
+    cfg = ReportConfig(variants=[Variant(name="apf_twin", policy="apf_spread",
+                                         twin={"velocity_lag": "calibrated",
+                                               "predict_with_model": True},
+                                         conditions=[[0.1, 0.0]])],
+                       calibration_model="second_order", velocity_lag=None, layouts=1,
+                       n_agents=3, calibration_layouts=1, calibration_seed=2, max_steps=60)
+    report = run(cfg, tmp_path)
+    fit = report["calibration"]
+    assert fit["model"] == "second_order" and 5.0 < fit["omega"] < 12.0
+    assert (report["velocity_lag"], report["velocity_omega"], report["velocity_zeta"]) == (
+        1.0, fit["omega"], fit["zeta"])
+    calibrated = report["variants"]["apf_twin"]["digital_model"]["calibrated"]
+    assert calibrated["velocity_omega"] == fit["omega"]
+    assert calibrated["metrics"] != report["variants"]["apf_twin"]["digital_model"][
+        "task_model"]["metrics"]
+    # the twin flew the fitted model: its per-sample prediction beats the task model's 10x
+    assert report["variants"]["apf_twin"]["fleet"][0]["prediction_error"]["ratio"] < 0.1
+    assert f"Digital model: second-order, omega {fit['omega']:.4g}" in (
+        tmp_path / "report.md").read_text()
+
+
 @pytest.mark.parametrize("values, named", [
     ({"losses": [1.5]}, "report.losses"), ({"layouts": 0}, "report.layouts"),
     ({"velocity_lag": 0.0}, "report.velocity_lag"), ({"variants": []}, "report.variants"),
@@ -163,6 +185,11 @@ def test_the_report_compares_digital_model_and_fleet(tmp_path):
     ({"variants": [{"name": "x"}, {"name": "x"}]}, "must differ"),
     ({"variants": [{"name": "x", "policy": "nosuch"}]}, "variants.x..policy='nosuch' is neither"),
     ({"calibration_layouts": 0}, "report.calibration_layouts=0 must be >= 1"),
+    ({"calibration_model": "cubic"}, "report.calibration_model='cubic' must be one of"),
+    ({"calibration_model": "second_order", "velocity_lag": 0.2},
+     "report.velocity_lag=0.2 must be null with calibration_model='second_order'"),
+    ({"variants": [{"name": "x", "twin": {"stale_after_s": "calibrated"}}]},
+     r"\['stale_after_s'\] cannot be 'calibrated'"),
 ])
 def test_bad_report_settings_are_named(values, named):
     with pytest.raises(TwinConfigError, match=named):

@@ -17,6 +17,8 @@ calibration_policy: apf_spread       # flown on perfect links to fit the digital
 calibration_layouts: 4
 calibration_seed: 100
 calibration_horizon_steps: 1         # fit the lag to predict the next telemetry sample
+calibration_model: lag               # lag | second_order (omega and zeta, 1-8 steps ahead;
+                                     # velocity_lag must then be null)
 velocity_lag: 0.128                  # the lag the twin-trained policy was trained with (the fit of
                                      # these calibration flights when it was made, with the samples
                                      # of uncommanded UAVs; without them 0.179); null: the fit

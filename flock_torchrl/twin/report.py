@@ -8,11 +8,14 @@ python -m flock_torchrl.twin.report --config conf/twin/report.yaml --out results
 
 Each variant is a policy and the twin's settings for its flights (e.g. the calibrated digital
 model and model-based prediction); it is flown in two digital models, the task's (instant
-velocity) and the calibrated one (the fitted velocity lag), and on the fleet. First the calibration flights (`calibration_policy`
-on `calibration_layouts`, perfect links) fit the digital model's velocity lag to the fleet's
-telemetry (calibration.py); `velocity_lag`, if given, is used instead of the fitted value
-(e.g. the value a policy was trained with). Every link setting applies to both
-directions of every UAV's link; each flight's links are seeded by its layout.
+velocity) and the calibrated one, and on the fleet. First the calibration flights
+(`calibration_policy` on `calibration_layouts`, perfect links) fit the digital model's velocity
+response to the fleet's telemetry (calibration.py): the lag (`calibration_model: lag`;
+`velocity_lag`, if given, is used instead of the fitted value, e.g. the value a policy was
+trained with) or the second-order response (`second_order`). A variant's twin setting
+`velocity_lag: calibrated` (or `velocity_omega: calibrated`) flies the twin with the fitted
+model. Every link setting applies to both directions of every UAV's link; each flight's links
+are seeded by its layout.
 """
 
 from __future__ import annotations
@@ -35,13 +38,14 @@ from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import fly_episodes, layouts_td
-from flock_torchrl.twin.calibration import calibrate
+from flock_torchrl.twin.calibration import MODELS, VelocityModel, as_model, calibrate, fitted_model
 from flock_torchrl.twin.config import load_config, reports_config_errors
 from flock_torchrl.twin.links import LinkConfig
 from flock_torchrl.twin.lockstep import LockstepFlight, fly
 from flock_torchrl.twin.scale import TwinConfigError, require
 
 CALIBRATED = "calibrated"
+CALIBRATED_KEYS = ("velocity_lag", "velocity_omega", "velocity_zeta")
 WITH_LINK_DELAY = "calibrated_with_link_delay"
 MODEL_LABELS = {"task_model": "task's model", CALIBRATED: "calibrated model"}
 SHOWN = ("F1_arrival_rate", "F3_collision_rate", "F6_arrival_time", "F7_neighbour_distance")
@@ -52,7 +56,7 @@ class Variant:
     name: str = "apf_spread"
     policy: str = "apf_spread"  # a controller name or a trained run / policy.pt
     twin: dict[str, Any] = field(default_factory=dict)  # TwinConfig keys for its flights;
-    # velocity_lag: calibrated puts the fitted lag there
+    # velocity_lag (or velocity_omega): calibrated puts the fitted model there
     # with twin.continual: the learner goes on from flight to flight of a link setting (the
     # layouts flown one after another as missions), else each flight starts afresh
     continual_across_flights: bool = True
@@ -73,6 +77,8 @@ class ReportConfig:
     n_obstacles: int = 6
     max_steps: int = 150  # task steps of every flight and digital-model episode
     velocity_lag: float | None = None  # the digital model's lag; null: the calibration's
+    calibration_model: str = "lag"  # the fit: lag | second_order (omega and zeta, 1-8 steps
+    # ahead; velocity_lag must be null)
     calibration_policy: str = "apf_spread"
     calibration_layouts: int = 4  # flights of the calibration, seeds calibration_seed, + 1, ...
     calibration_seed: int = 100
@@ -107,6 +113,15 @@ class ReportConfig:
                 f"report.workers={self.workers!r} must be an int >= 1")
         require(self.velocity_lag is None or 0 < self.velocity_lag <= 1,
                 f"report.velocity_lag={self.velocity_lag!r} must be in (0, 1] or null")
+        require(self.calibration_model in MODELS,
+                f"report.calibration_model={self.calibration_model!r} must be one of {MODELS}")
+        require(self.calibration_model == "lag" or self.velocity_lag is None,
+                f"report.velocity_lag={self.velocity_lag!r} must be null with "
+                f"calibration_model={self.calibration_model!r} (the fit is the model)")
+        for v in self.variants:
+            bad = [k for k, x in v.twin.items() if x == CALIBRATED and k not in CALIBRATED_KEYS]
+            require(not bad, f"report.variants[{v.name}].twin: {bad} cannot be {CALIBRATED!r} "
+                             f"(only {CALIBRATED_KEYS})")
         for name in ("calibration_layouts", "calibration_horizon_steps"):
             require(getattr(self, name) >= 1, f"report.{name}={getattr(self, name)!r} must be >= 1")
         for key, policy in [("calibration_policy", self.calibration_policy),
@@ -114,9 +129,10 @@ class ReportConfig:
             require(names_a_policy(policy),
                     f"report.{key}={policy!r} is neither a registered controller "
                     f"{list(POLICY_NAMES)}, a module:factory nor an existing run or policy file")
+        example = VelocityModel(alpha=0.5) if self.calibration_model == "lag" \
+            else VelocityModel(omega=10.0)
         for v in self.variants:  # every flight's fleet, twin and scale settings, before any
-            self.flight(policy=v.policy,
-                        twin={k: _resolve(x, 0.5) for k, x in v.twin.items()}).configs()
+            self.flight(policy=v.policy, twin=twin_settings(v.twin, example)).configs()
 
     def flight(self, **keys: Any) -> LockstepFlight:
         """A flight of this report (its N, M, length, scale and fleet settings) with `keys`."""
@@ -141,15 +157,28 @@ def calibration_records(cfg: ReportConfig) -> tuple[dict, dict, float]:
 
 
 def calibration_flights(cfg: ReportConfig) -> dict[str, Any]:
-    """Fly `calibration_policy` on perfect links and fit the velocity lag to the telemetry."""
+    """Fly `calibration_policy` on perfect links and fit the digital model to the telemetry."""
     samples, logs, dt = calibration_records(cfg)
-    result = calibrate(samples, logs, dt, cfg.calibration_horizon_steps)
+    result = calibrate(samples, logs, dt, cfg.calibration_horizon_steps,
+                       model=cfg.calibration_model)
     seeds = sorted({seed for seed, _ in samples})
     return {"policy": cfg.calibration_policy, "layout_seeds": seeds, **result}
 
 
-def _resolve(value: Any, lag: float) -> Any:
-    return lag if value == CALIBRATED else value
+def twin_settings(twin: dict[str, Any], model: VelocityModel) -> dict[str, Any]:
+    """A variant's twin settings with `model`'s velocity keys where any of them is
+    `calibrated`."""
+    if CALIBRATED not in twin.values():
+        return dict(twin)
+    return {**{k: v for k, v in twin.items() if k not in CALIBRATED_KEYS}, **model.task_keys()}
+
+
+def model_keys(model: VelocityModel) -> dict[str, Any]:
+    """How a flown model is recorded: its lag, and omega and zeta when it has them."""
+    keys = {"velocity_lag": model.alpha}
+    if model.omega is not None:
+        keys.update(velocity_omega=model.omega, velocity_zeta=model.zeta)
+    return keys
 
 
 def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
@@ -158,29 +187,30 @@ def link_delay_steps(cfg: ReportConfig, latency_s: float) -> int:
     return round(2 * latency_s / twin.scale.to_seconds(twin.task().dt))
 
 
-def digital_model(variant: Variant, cfg: ReportConfig, model_lag: float,
+def digital_model(variant: Variant, cfg: ReportConfig, model: VelocityModel | float,
                   delay_steps: int = 0, layouts: int | None = None,
                   **task_keys: Any) -> dict[str, Any]:
-    """F1-F9 of the variant's policy in FlockingEnv with velocity lag `model_lag` and
-    `delay_steps` of command delay on `layouts` layouts from `cfg.layout_seed` on (null: the
-    fleet's `cfg.layouts`); `task_keys`: other `TaskConfig` fields (`velocity_omega`, ...)."""
-    task = cfg.flight().configs()[1].task().replace(velocity_lag=model_lag,
-                                                    command_delay_steps=delay_steps, **task_keys)
+    """F1-F9 of the variant's policy in FlockingEnv with the velocity response `model` (or that
+    lag) and `delay_steps` of command delay on `layouts` layouts from `cfg.layout_seed` on
+    (null: the fleet's `cfg.layouts`); `task_keys`: other `TaskConfig` fields."""
+    model = as_model(model)
+    keys = {**model.task_keys(), **task_keys}
+    task = cfg.flight().configs()[1].task().replace(command_delay_steps=delay_steps, **keys)
     count = cfg.layouts if layouts is None else layouts
     layouts_flown = torch.cat([layouts_td(task, 1, cfg.layout_seed + k) for k in range(count)])
     loaded = load_policy(variant.policy, task)
     env = with_neighbour_history(FlockingEnv(num_envs=count, task=task),
                                  loaded.history_length, loaded.neighbour_history)
     traj = fly_episodes(env, loaded.module, layouts_flown)
-    return {"velocity_lag": model_lag, "command_delay_steps": delay_steps, "layouts": count,
+    return {**model_keys(model), "command_delay_steps": delay_steps, "layouts": count,
             **task_keys,
             "metrics": evaluate_metrics(traj, task),
             "per_layout_F1": (traj["agents", "status"][:, -1] == 1).float().mean(-1).tolist()}
 
 
-def fleet_flights(variant: Variant, cfg: ReportConfig, lag: float, latency: float,
+def fleet_flights(variant: Variant, cfg: ReportConfig, model: VelocityModel, latency: float,
                   loss: float) -> dict[str, Any]:
-    twin = {k: _resolve(v, lag) for k, v in variant.twin.items()}
+    twin = twin_settings(variant.twin, model)
     link = LinkConfig(latency_s=latency, loss=loss)
     trajectories, per_layout, errors, events = [], [], {"task_model": [], "digital_model": []}, {}
     task = learner = None
@@ -217,40 +247,41 @@ def _cells(cfg: ReportConfig) -> list[tuple[int, float, float]]:
             for lat, loss in (v.conditions or grid)]
 
 
-def _fly_cell(cfg: ReportConfig, lag: float, index: int,
+def _fly_cell(cfg: ReportConfig, model: VelocityModel, index: int,
               cell: tuple[int, float, float]) -> dict[str, Any]:
     torch.set_num_threads(1)
     k, latency, loss = cell
     # a continual learner samples its buffer with torch's generator: seeded by the cell, a
     # cell's flights are the same whichever process flies it, after whatever
     torch.manual_seed(index)
-    return fleet_flights(cfg.variants[k], cfg, lag, latency, loss)
+    return fleet_flights(cfg.variants[k], cfg, model, latency, loss)
 
 
 def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
     calibration = calibration_flights(cfg)
-    lag = calibration["alpha"] if cfg.velocity_lag is None else cfg.velocity_lag
-    print(f"calibration: velocity_lag {calibration['alpha']:.4f}, one-step error ratio "
-          f"{calibration['one_step']['ratio']:.3f}; the digital model's lag {lag:.4f}",
+    fitted = fitted_model(calibration)
+    model = fitted if cfg.velocity_lag is None else VelocityModel(alpha=cfg.velocity_lag)
+    print(f"calibration: {fitted.describe()}, one-step error ratio "
+          f"{calibration['one_step']['ratio']:.3f}; the digital model: {model.describe()}",
           flush=True)
-    report = {"config": asdict(cfg), "velocity_lag": lag, "calibration": calibration,
+    report = {"config": asdict(cfg), **model_keys(model), "calibration": calibration,
               "threads": torch.get_num_threads(), "variants": {}}
     for variant in cfg.variants:
         entry = {"policy": variant.policy, "twin": variant.twin,
                  "digital_model": {
                      "task_model": digital_model(variant, cfg, 1.0),
-                     CALIBRATED: digital_model(variant, cfg, lag),
+                     CALIBRATED: digital_model(variant, cfg, model),
                      # the calibrated model with each link setting's round trip as command delay
                      WITH_LINK_DELAY: {str(latency): digital_model(
-                         variant, cfg, lag, link_delay_steps(cfg, latency))
+                         variant, cfg, model, link_delay_steps(cfg, latency))
                          for latency in cfg.latencies_s}},
                  "fleet": []}
         if cfg.digital_model_layouts is not None:
             entry["digital_model_wide"] = {
-                model: digital_model(variant, cfg, model_lag, layouts=cfg.digital_model_layouts)
-                for model, model_lag in (("task_model", 1.0), (CALIBRATED, lag))}
+                name: digital_model(variant, cfg, flown, layouts=cfg.digital_model_layouts)
+                for name, flown in (("task_model", 1.0), (CALIBRATED, model))}
         report["variants"][variant.name] = entry
         print(f"{variant.name}: digital model F1 task model "
               f"{entry['digital_model']['task_model']['metrics']['F1_arrival_rate']['mean']:.3f}"
@@ -272,11 +303,11 @@ def run(cfg: ReportConfig, out: Path) -> dict[str, Any]:
 
     if cfg.workers == 1:
         for n, cell in enumerate(cells):
-            record(cell, _fly_cell(cfg, lag, n, cell))
+            record(cell, _fly_cell(cfg, model, n, cell))
     else:
         context = multiprocessing.get_context("spawn")  # no torch state forked mid-use
         with ProcessPoolExecutor(cfg.workers, mp_context=context) as pool:
-            futures = {pool.submit(_fly_cell, cfg, lag, n, cell): cell
+            futures = {pool.submit(_fly_cell, cfg, model, n, cell): cell
                        for n, cell in enumerate(cells)}
             for future in as_completed(futures):
                 record(futures[future], future.result())
@@ -291,6 +322,12 @@ def _write(out: Path, report: dict[str, Any]) -> None:
     write_json_atomic(out / "report.json", report, indent=1, default=str)
 
 
+def flown_model(record: dict[str, Any]) -> VelocityModel:
+    """The velocity response a report, or one of its digital-model entries, records."""
+    return VelocityModel(record["velocity_lag"], record.get("velocity_omega"),
+                         record.get("velocity_zeta", VelocityModel.zeta))
+
+
 def _mean(metrics: dict[str, Any], name: str) -> float | None:
     return metrics[name]["mean"]
 
@@ -299,20 +336,22 @@ def markdown(report: dict[str, Any]) -> str:
     cfg = report["config"]
     lines = [f"# Sim-to-real: {cfg['layouts']} layouts (seeds {cfg['layout_seed']}..), "
              f"N = {cfg['n_agents']}, M = {cfg['n_obstacles']}", "",
-             f"Digital model velocity lag: {report['velocity_lag']:.4f}"]
+             f"Digital model: {flown_model(report).describe()}"]
     if report["calibration"]:
         c = report["calibration"]
+        fit = (f"omega {c['omega']:.4g} per task s, zeta {c['zeta']:.3f}; fitted 1-8 steps ahead"
+               if c.get("model") == "second_order" else
+               f"alpha {c['alpha']:.4f} (time constant {c['time_constant_s']:.2f} s); fitted "
+               f"{c['horizon_steps']} step(s) ahead")
         lines += ["", f"Calibration ({c['policy']} on layouts {c['layout_seeds']}, perfect "
-                      f"links): alpha {c['alpha']:.4f} (time constant {c['time_constant_s']:.2f}"
-                      f" s); held-out prediction error one step ahead "
+                      f"links): {fit}; held-out prediction error one step ahead "
                       f"{c['one_step']['task_model']:.5f} -> {c['one_step']['calibrated']:.5f} "
-                      f"(ratio {c['one_step']['ratio']:.3f}); fitted {c['horizon_steps']} "
-                      f"step(s) ahead"]
+                      f"(ratio {c['one_step']['ratio']:.3f})"]
     for name, entry in report["variants"].items():
         lines += ["", f"## {name} (`{entry['policy']}`, twin {json.dumps(entry['twin'])})", ""]
         for model, label in MODEL_LABELS.items():
             d = entry["digital_model"][model]
-            lines.append(f"- digital model, {label} (velocity lag {d['velocity_lag']:.4g}): "
+            lines.append(f"- digital model, {label} ({flown_model(d).describe()}): "
                          + ", ".join(f"{m.split('_')[0]} {_fmt(_mean(d['metrics'], m))}"
                                      for m in SHOWN))
         for model, d in entry.get("digital_model_wide", {}).items():
