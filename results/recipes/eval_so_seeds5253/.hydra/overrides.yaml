@@ -1,0 +1,3 @@
+- policies=['bcddpg_so_seed52=results/recipes/bcddpg_so_seed52_best.pt','bcddpg_so_seed53=results/recipes/bcddpg_so_seed53_best.pt','ddpg_so_seed52=results/recipes/ddpg_so_seed52_best.pt','ddpg_so_seed53=results/recipes/ddpg_so_seed53_best.pt','bcddpg_task_seed24=results/recipes/bcddpg_c256pp_margin25_rule_seed24_best.pt','bcddpg_task_seed25=results/recipes/bcddpg_c256pp_margin25_rule_seed25_best.pt','ddpg_task_seed24=results/recipes/ddpg_margin25_rule_seed24_best.pt','ddpg_task_seed25=results/recipes/ddpg_margin25_rule_seed25_best.pt',apf_tight,apf_spread]
+- +task.velocity_omega=15.9
+- save_trajectories=false
