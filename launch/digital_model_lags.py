@@ -20,15 +20,15 @@ from pathlib import Path
 import torch
 
 from flock_torchrl.results import read_json, write_json_atomic
-from flock_torchrl.task import TaskConfig, TaskConfigError
+from flock_torchrl.twin.calibration import VelocityModel
 from flock_torchrl.twin.report import ReportConfig, digital_model, link_delay_steps
 
 LAGS = (1.0, 0.128, 0.2, 0.33, 0.5)
 WIDE_LAYOUTS = 200
 
 
-def parse_models(tokens: tuple[str, ...]) -> list[tuple[str, float, dict]]:
-    """(label, velocity lag, other task keys) of each model asked for: a lag in (0, 1], or
+def parse_models(tokens: tuple[str, ...]) -> list[tuple[str, VelocityModel]]:
+    """(label, velocity response) of each model asked for: a lag in (0, 1], or
     `second_order:OMEGA:ZETA` (the second-order response, omega > 0 per task second, zeta >= 0);
     none: `LAGS`."""
     models = []
@@ -39,10 +39,9 @@ def parse_models(tokens: tuple[str, ...]) -> list[tuple[str, float, dict]]:
             except ValueError:
                 raise SystemExit(f"{text!r} is not second_order:OMEGA:ZETA") from None
             try:
-                TaskConfig(velocity_omega=omega, velocity_zeta=zeta).validate()
-            except TaskConfigError as error:
+                models.append((text, VelocityModel(omega=omega, zeta=zeta)))
+            except ValueError as error:
                 raise SystemExit(f"{text!r}: {error}") from None
-            models.append((text, 1.0, {"velocity_omega": omega, "velocity_zeta": zeta}))
             continue
         try:
             lag = float(text)
@@ -50,7 +49,7 @@ def parse_models(tokens: tuple[str, ...]) -> list[tuple[str, float, dict]]:
             raise SystemExit(f"lag {text!r} is not a number") from None
         if not 0 < lag <= 1:
             raise SystemExit(f"lag {text!r} must be in (0, 1]")
-        models.append((str(lag), lag, {}))
+        models.append((str(lag), VelocityModel(alpha=lag)))
     return models
 
 
@@ -66,16 +65,16 @@ def main(report_dir: str, out: str, *lags: str) -> None:
         fleet = report["variants"][variant.name]["fleet"]
         row = {"fleet_F1": {f"{f['latency_s']}_{f['loss']}": f["metrics"]["F1_arrival_rate"]["mean"]
                             for f in fleet}, "digital_model": {}}
-        for label, lag, keys in chosen:
-            paired = digital_model(variant, cfg, lag, **keys)
-            wide = digital_model(variant, cfg, lag, layouts=WIDE_LAYOUTS, **keys)
+        for label, model in chosen:
+            paired = digital_model(variant, cfg, model)
+            wide = digital_model(variant, cfg, model, layouts=WIDE_LAYOUTS)
             row["digital_model"][label] = {
                 f"F1_{cfg.layouts}_layouts": paired["metrics"]["F1_arrival_rate"]["mean"],
                 f"F1_{WIDE_LAYOUTS}_layouts": wide["metrics"]["F1_arrival_rate"]["mean"],
                 f"F1_{WIDE_LAYOUTS}_layouts_ci95": wide["metrics"]["F1_arrival_rate"]["ci95"]}
             for latency in sorted({f["latency_s"] for f in fleet} - {0.0}):
                 steps = link_delay_steps(cfg, latency)  # the link's round trip, as the report
-                delayed = digital_model(variant, cfg, lag, delay_steps=steps, **keys)
+                delayed = digital_model(variant, cfg, model, delay_steps=steps)
                 row["digital_model"][label][f"F1_{cfg.layouts}_layouts_delay_{steps}"] = \
                     delayed["metrics"]["F1_arrival_rate"]["mean"]
         print(variant.name, row, flush=True)
