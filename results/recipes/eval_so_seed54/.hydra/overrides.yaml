@@ -1,0 +1,3 @@
+- policies=['bcddpg_so_seed54=results/recipes/bcddpg_so_seed54_best.pt']
+- +task.velocity_omega=15.9
+- save_trajectories=false
