@@ -34,14 +34,12 @@ def main(out: str | None = None) -> None:
     samples, logs, dt = calibration_records(cfg)
 
     def pairs_at(horizon: int, dead: float):
-        delayed = {}
-        for uav, log in logs.items():
-            delayed[uav] = copy.copy(log)
-            delayed[uav].delay += dead * dt
+        delayed = {id(log): copy.copy(log) for log in logs.values()}
+        for log in delayed.values():
+            log.delay += dead * dt
         # chosen with the logs as flown, so the same pairs for every d
-        pairs = [(a, b, delayed[uav]) for uav, uav_samples in samples.items() for a, b, _ in
-                 commanded_pairs({uav: uav_samples}, {uav: logs[uav]}, dt, horizon)]
-        return sorted(pairs, key=lambda p: p[0].t)
+        return [(a, b, delayed[id(log)]) for a, b, log in commanded_pairs(samples, logs, dt,
+                                                                          horizon)]
 
     rows = []
     for dead in DEAD_TIMES:

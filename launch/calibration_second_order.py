@@ -26,13 +26,11 @@ from dataclasses import fields
 import yaml
 
 from flock_torchrl.results import write_json_atomic
-from flock_torchrl.twin.calibration import (SECOND_ORDER_HORIZONS, SecondOrderBatch,
-                                            fit_second_order, fit_velocity_lag,
+from flock_torchrl.twin.calibration import SECOND_ORDER_HORIZONS as HORIZONS
+from flock_torchrl.twin.calibration import (SecondOrderBatch, fit_second_order, fit_velocity_lag,
                                             prediction_error, second_order_pairs,
                                             set_accelerations)
 from flock_torchrl.twin.report import ReportConfig, calibration_records
-
-HORIZONS = SECOND_ORDER_HORIZONS
 
 
 def main(out: str | None = None) -> None:

@@ -662,8 +662,7 @@ def test_digital_model_lags_reproduces_the_committed_report_s_digital_model(tmp_
                         ((folder, "1.5"), "lag '1.5' must be in (0, 1]"),
                         ((tmp_path, "0.2"), "holds no report.json"),
                         ((folder, "second_order:15"), "is not second_order:OMEGA:ZETA"),
-                        ((folder, "second_order:-1:0.4"),
-                         "omega=-1.0 must be a finite number > 0")]:
+                        ((folder, "second_order:-1:0.4"), "velocity_omega=-1.0 must be null")]:
         refused = run_script(root / "launch" / "digital_model_lags.py", args[0],
                              tmp_path / "no.json", *args[1:])
         assert refused.returncode != 0 and named in refused.stderr, refused.stderr[-2000:]

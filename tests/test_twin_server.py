@@ -320,5 +320,5 @@ def test_second_order_prediction_flies_as_flocking_env():
     assert vel == pytest.approx(env.vel[0, 0].double().numpy(), abs=1e-5)
     assert accel == pytest.approx(env.accel[0, 0].double().numpy(), abs=1e-3)
     assert np.abs(accel).max() > 0.1  # the response is still moving
-    with pytest.raises(ValueError, match="omega=15.9 must be .* with alpha 1"):
+    with pytest.raises(ValueError, match="velocity_lag=0.5 must be 1 with velocity_omega = 15.9"):
         VelocityModel(alpha=0.5, omega=15.9)

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from flock_torchrl.dynamics import second_order_exp
+from flock_torchrl.task import TaskConfig
 
 from flock_torchrl.twin.config import reports_config_errors
 
@@ -54,21 +55,15 @@ MODELS = ("lag", "second_order")
 class VelocityModel:
     """The digital model's velocity response: the first-order lag `alpha` per task step (1: the
     task's instant response) or, with `omega` (per task second), the second-order response of
-    damping `zeta`; `task_keys()` are the `TaskConfig` fields that make FlockingEnv fly it."""
+    damping `zeta`; `task_keys()` are the `TaskConfig` fields that make FlockingEnv fly it, and
+    `TaskConfig`'s rules check them (`TaskConfigError`, a ValueError, names the bad one)."""
 
     alpha: float = 1.0
     omega: float | None = None
     zeta: float = 0.41
 
     def __post_init__(self) -> None:
-        if not 0 < self.alpha <= 1:
-            raise ValueError(f"velocity lag alpha={self.alpha!r} must be in (0, 1]")
-        if self.omega is not None and not (math.isfinite(self.omega) and self.omega > 0
-                                           and self.alpha == 1):
-            raise ValueError(f"velocity omega={self.omega!r} must be a finite number > 0, "
-                             f"with alpha 1 (alpha={self.alpha!r})")
-        if not (math.isfinite(self.zeta) and self.zeta >= 0):
-            raise ValueError(f"velocity zeta={self.zeta!r} must be a finite number >= 0")
+        TaskConfig(**self.task_keys()).validate()
 
     @property
     def is_task_model(self) -> bool:
@@ -82,6 +77,9 @@ class VelocityModel:
         if self.omega is not None:
             return f"second-order, omega {self.omega:.4g}, zeta {self.zeta:.4g}"
         return f"velocity lag {self.alpha:.4g}"
+
+
+TASK_MODEL = VelocityModel()  # the task's instant response
 
 
 def as_model(model: VelocityModel | float) -> VelocityModel:
@@ -232,6 +230,7 @@ def prediction_error(pairs: list[tuple[Sample, Sample, CommandLog]],
     (by `model`, a `VelocityModel` or the lag alpha, from the first sample's `accel`)."""
     if not pairs:
         return math.nan
+    model = as_model(model)
     return float(np.mean([np.linalg.norm(predict(a.pos, a.vel, a.t, b.t, log, model, dt,
                                                  a.accel)[0] - b.pos) for a, b, log in pairs]))
 

@@ -50,9 +50,9 @@ from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.results import write_json_atomic
 from flock_torchrl.rollout import layouts_td
 from flock_torchrl.task import TaskConfig
-from flock_torchrl.twin.calibration import (MODELS, CommandLog, Sample, VelocityModel,
-                                            accel_from_history, calibrate, fitted_model,
-                                            predict, predict_motion)
+from flock_torchrl.twin.calibration import (MODELS, TASK_MODEL, CommandLog, Sample,
+                                            VelocityModel, accel_from_history, calibrate,
+                                            fitted_model, predict, predict_motion)
 from flock_torchrl.twin.config import config_from_cli, reports_config_errors, run_until_stopped
 from flock_torchrl.twin.continual import ContinualConfig, ContinualLearner
 from flock_torchrl.twin.estimator import EstimatorConfig, KalmanTrack
@@ -412,7 +412,7 @@ class TwinServer:
             return
         if self.model.is_task_model:  # the digital model is the task's: nothing to compare
             return
-        for name, model in (("task_model", 1.0), ("digital_model", self.model)):
+        for name, model in (("task_model", TASK_MODEL), ("digital_model", self.model)):
             predicted, _ = predict(last.pos, last.vel, last.t, sample.t, log, model, self.task.dt,
                                    last.accel)
             uav.prediction_errors[name].append(float(np.linalg.norm(predicted - sample.pos)))
@@ -448,17 +448,15 @@ class TwinServer:
         speed = self.task.start_speed_fraction * self.task.v_max
         pos, vel, accel = [], [], []
         for uav in self.uavs:
-            # dv/dt of the newest sample (the second-order model's; zero when not known)
+            # dv/dt of the newest sample (the second-order model's; None: not known)
             newest = uav.samples_log[-1].accel if uav.samples_log else None
-            w = np.zeros(2) if newest is None else newest
+            w = np.zeros(2)
             if uav.track.time is None:  # never heard: the layout's start state
                 pos.append(start_pos[uav.index].double().numpy())
                 vel.append(speed * np.array([math.cos(uav.heading), math.sin(uav.heading)]))
-                w = np.zeros(2)
             elif uav.stale:  # the fleet holds it: last estimate, at rest
                 pos.append(uav.track.x[:2].copy())
                 vel.append(np.zeros(2))
-                w = np.zeros(2)
             elif self.cfg.predict_with_model and uav.commands_log.times:
                 t0 = uav.track.time
                 t1 = self.scale.to_task_time(now) + uav.commands_log.delay
@@ -470,6 +468,7 @@ class TwinServer:
                 x, _ = uav.track.predict(self.scale.to_task_time(now))
                 pos.append(x[:2])
                 vel.append(x[2:])
+                w = w if newest is None else newest
             accel.append(w)
         td = self.layout.clone()
         td.set(("agents", "pos"), torch.as_tensor(np.stack(pos), dtype=torch.float32)[None])
