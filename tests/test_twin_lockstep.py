@@ -89,7 +89,7 @@ def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_ar
     """Across 100 ms each way, the filter's estimate now lags the UAV that the next set-point
     will reach; the digital model with the set-points in flight predicts it."""
     link = LinkConfig(latency_s=0.1)
-    errors = {}
+    errors, model_errors = {}, {}
     for name, twin in (("filter", {"velocity_lag": 0.09}),
                        ("model", {"velocity_lag": 0.09, "predict_with_model": True}),
                        # the online fit of this vehicle at this scale (above)
@@ -103,8 +103,15 @@ def test_model_prediction_puts_the_mirror_where_the_uav_is_when_the_set_point_ar
             for i in tick["commanded"]:
                 gaps.append(float(np.linalg.norm(np.array(tick["pos"][i]) - true[arrival, i].numpy())))
         errors[name] = float(np.mean(gaps))
+        scored = [u["model_error"] for u in result["twin"]["uavs"]]
+        assert all(m["count"] > 30 for m in scored)
+        model_errors[name] = float(np.mean([m["mean"] for m in scored]))
     assert errors["model"] < 0.5 * errors["filter"], errors
     assert errors["second_order"] < 0.5 * errors["model"], errors
+    # model_error scores each prediction against the estimate of the time it is for, once the
+    # telemetry of then arrives: the second-order mirror, predicting across both delays and a
+    # step, beats the filter's extrapolation across one delay and a step
+    assert model_errors["second_order"] < 0.75 * model_errors["filter"], model_errors
 
 
 def test_the_report_compares_digital_model_and_fleet(tmp_path):

@@ -15,7 +15,8 @@ Safety: a UAV whose newest sample is older than `stale_after_s` is stale and get
 velocity. Events (`stale`, `recovered`, `desync`, `resynced`, `malformed_packet`,
 `out_of_order_sample`, `foreign_system`, `fleet_clock_reset`, `status`) go to `events.jsonl`.
 After each step the mirror is stepped with the same actions: its prediction of the next state
-against the next estimate is the digital model's one-step error (`model_error`). The mirror's
+against the filter's estimate at that time, once telemetry of it arrives, is the digital model's
+one-step error (`model_error`). The mirror's
 velocity response is the digital model's (`velocity_lag`, or `velocity_omega` and
 `velocity_zeta`), fitted to the telemetry in flight with `calibrate_after_steps`
 (calibration.py).
@@ -204,7 +205,10 @@ class TwinUAV:
         self.max_command_age_s = 0.0
         self.innovations: list[float] = []
         self.model_errors: list[float] = []
-        self.predicted_pos: np.ndarray | None = None  # mirror's prediction for the next step
+        # the mirror's predictions of where the UAV will be, as (task time, position), scored
+        # against the filter's estimate at that time once telemetry of it arrives
+        self.pending_predictions: deque[tuple[float, np.ndarray]] = deque()
+        self.state_time = 0.0  # task time of the mirror's state of this UAV at the last step
         self.samples_log: list[Sample] = []  # telemetry on the twin's clock, task units
         self.commands_log = CommandLog()  # set-points sent, and the downlink delay estimate
         self.prediction_errors: dict[str, list[float]] = {"task_model": [], "digital_model": []}
@@ -358,6 +362,7 @@ class TwinServer:
             self.events.log("fleet_clock_reset", uav=uav.index, stamp_ms=stamp,
                             newest_ms=uav.newest_stamp_ms)
             uav.track.reset()
+            uav.pending_predictions.clear()
             uav.timesync.clear()
             uav.offset, uav.offset_source, uav.newest_stamp_ms = None, "none", None
         if uav.newest_stamp_ms is not None and stamp <= uav.newest_stamp_ms:
@@ -379,6 +384,7 @@ class TwinServer:
         vel = self.scale.ned_vel_to_task(np.array(values[3:]))
         uav.down_m = message.z
         self._record_sample(uav, Sample(self.scale.to_task_time(sample_time), pos, vel))
+        before = None if uav.track.time is None else (uav.track.time, uav.track.x[:2].copy())
         innovation = uav.track.update(self.scale.to_task_time(sample_time), pos, vel)
         if innovation is None:  # older than the state: the offset moved under it
             self.events.log("out_of_order_sample", uav=uav.index, stamp_ms=stamp,
@@ -387,6 +393,7 @@ class TwinServer:
         uav.samples += 1
         uav.ever_heard = True
         uav.innovations.append(innovation)
+        self._score_predictions(uav, before)
         if innovation > self.cfg.desync_innovation:
             uav.desync_run += 1
             if uav.desync_run >= self.cfg.desync_samples and not uav.desync:
@@ -397,6 +404,19 @@ class TwinServer:
             if uav.desync:
                 uav.desync = False
                 self.events.log("resynced", uav=uav.index)
+
+    def _score_predictions(self, uav: TwinUAV, before: tuple[float, np.ndarray] | None) -> None:
+        """`model_error`: each prediction of the mirror for a time the filter has now passed,
+        against the filter's estimate then (interpolated between its states before and after
+        the new sample; not scored across a gap of over two task steps)."""
+        t1, p1 = uav.track.time, uav.track.x[:2]
+        while uav.pending_predictions and uav.pending_predictions[0][0] <= t1:
+            t, predicted = uav.pending_predictions.popleft()
+            if before is None or not before[0] <= t or t1 - before[0] > 2 * self.task.dt:
+                continue
+            t0, p0 = before
+            estimate = p1 if t1 == t0 else p0 + (p1 - p0) * (t - t0) / (t1 - t0)
+            uav.model_errors.append(float(np.linalg.norm(estimate - predicted)))
 
     def _record_sample(self, uav: TwinUAV, sample: Sample) -> None:
         """Keep the sample; while the UAV is commanded and the digital model is not the task's
@@ -451,6 +471,7 @@ class TwinServer:
             # dv/dt of the newest sample (the second-order model's; None: not known)
             newest = uav.samples_log[-1].accel if uav.samples_log else None
             w = np.zeros(2)
+            uav.state_time = self.scale.to_task_time(now)
             if uav.track.time is None:  # never heard: the layout's start state
                 pos.append(start_pos[uav.index].double().numpy())
                 vel.append(speed * np.array([math.cos(uav.heading), math.sin(uav.heading)]))
@@ -459,7 +480,7 @@ class TwinServer:
                 vel.append(np.zeros(2))
             elif self.cfg.predict_with_model and uav.commands_log.times:
                 t0 = uav.track.time
-                t1 = self.scale.to_task_time(now) + uav.commands_log.delay
+                t1 = uav.state_time = self.scale.to_task_time(now) + uav.commands_log.delay
                 p, v, w = predict_motion(uav.track.x[:2], uav.track.x[2:], t0, t1,
                                          uav.commands_log, self.model, self.task.dt, newest)
                 pos.append(p)
@@ -492,7 +513,8 @@ class TwinServer:
             age = math.inf if uav.track.time is None else now - self._track_seconds(uav)
             stale = age > self.cfg.stale_after_s
             if uav.status != dyn.FLYING:  # done: never commanded again, its silence is no event
-                uav.stale, uav.predicted_pos = stale, None
+                uav.stale = stale
+                uav.pending_predictions.clear()
                 continue
             if stale and not uav.stale and uav.ever_heard:
                 self.events.log("stale", uav=uav.index, age_s=round(age, 3))
@@ -501,10 +523,6 @@ class TwinServer:
                                 age_s=round(age, 3))
                 uav.acquired = True
             uav.stale = stale
-            if uav.predicted_pos is not None and not stale:
-                x, _ = uav.track.predict(self.scale.to_task_time(now))
-                uav.model_errors.append(float(np.linalg.norm(x[:2] - uav.predicted_pos)))
-            uav.predicted_pos = None
         state = self._mirror_state(now)
         obs = self.mirror.reset(state, set_state=True, set_motion=True)
         tick = {"t": round(now, 3),
@@ -549,7 +567,7 @@ class TwinServer:
                               "command": vel[0, uav.index].tolist()})
             uav.commands += 1
             uav.max_command_age_s = max(uav.max_command_age_s, now - self._track_seconds(uav))
-            uav.predicted_pos = predicted_pos[uav.index]
+            uav.pending_predictions.append((uav.state_time + task.dt, predicted_pos[uav.index]))
             tick["commanded"].append(uav.index)
         if self.learner is not None:
             self._learn(seen, action, state, tick)
