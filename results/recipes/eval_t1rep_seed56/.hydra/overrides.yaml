@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_t1rep_seed56=results/recipes/bcddpg_main_t1rep_seed56_best.pt',apf_tight]
+- save_trajectories=false
