@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_t1rep_seed59=results/recipes/bcddpg_main_t1rep_seed59_best.pt']
+- save_trajectories=false
