@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_t1rep_seed62=results/recipes/bcddpg_main_t1rep_seed62_best.pt']
+- save_trajectories=false
