@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_t1rep_seed65=results/recipes/bcddpg_main_t1rep_seed65_best.pt']
+- save_trajectories=false
