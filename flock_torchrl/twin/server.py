@@ -208,7 +208,6 @@ class TwinUAV:
         # the mirror's predictions of where the UAV will be, as (task time, position), scored
         # against the filter's estimate at that time once telemetry of it arrives
         self.pending_predictions: deque[tuple[float, np.ndarray]] = deque()
-        self.state_time = 0.0  # task time of the mirror's state of this UAV at the last step
         self.samples_log: list[Sample] = []  # telemetry on the twin's clock, task units
         self.commands_log = CommandLog()  # set-points sent, and the downlink delay estimate
         self.prediction_errors: dict[str, list[float]] = {"task_model": [], "digital_model": []}
@@ -414,8 +413,8 @@ class TwinServer:
             t, predicted = uav.pending_predictions.popleft()
             if before is None or not before[0] <= t or t1 - before[0] > 2 * self.task.dt:
                 continue
-            t0, p0 = before
-            estimate = p1 if t1 == t0 else p0 + (p1 - p0) * (t - t0) / (t1 - t0)
+            t0, p0 = before  # t0 < t1: the filter took no sample as old as its state
+            estimate = p0 + (p1 - p0) * (t - t0) / (t1 - t0)
             uav.model_errors.append(float(np.linalg.norm(estimate - predicted)))
 
     def _record_sample(self, uav: TwinUAV, sample: Sample) -> None:
@@ -463,15 +462,17 @@ class TwinServer:
         return self.scale.to_seconds(uav.track.time)
 
     # ------------------------------------------------------------------ control step
-    def _mirror_state(self, now: float) -> TensorDict:
+    def _mirror_state(self, now: float) -> tuple[TensorDict, list[float]]:
+        """The mirror's state at `now`, and the task time each UAV's state is for (with
+        `predict_with_model`, when a set-point sent now lands)."""
         start_pos = self.layout["agents", "pos"][0]
         speed = self.task.start_speed_fraction * self.task.v_max
-        pos, vel, accel = [], [], []
+        pos, vel, accel, times = [], [], [], []
         for uav in self.uavs:
             # dv/dt of the newest sample (the second-order model's; None: not known)
             newest = uav.samples_log[-1].accel if uav.samples_log else None
             w = np.zeros(2)
-            uav.state_time = self.scale.to_task_time(now)
+            t = self.scale.to_task_time(now)
             if uav.track.time is None:  # never heard: the layout's start state
                 pos.append(start_pos[uav.index].double().numpy())
                 vel.append(speed * np.array([math.cos(uav.heading), math.sin(uav.heading)]))
@@ -479,18 +480,18 @@ class TwinServer:
                 pos.append(uav.track.x[:2].copy())
                 vel.append(np.zeros(2))
             elif self.cfg.predict_with_model and uav.commands_log.times:
-                t0 = uav.track.time
-                t1 = uav.state_time = self.scale.to_task_time(now) + uav.commands_log.delay
-                p, v, w = predict_motion(uav.track.x[:2], uav.track.x[2:], t0, t1,
+                t += uav.commands_log.delay
+                p, v, w = predict_motion(uav.track.x[:2], uav.track.x[2:], uav.track.time, t,
                                          uav.commands_log, self.model, self.task.dt, newest)
                 pos.append(p)
                 vel.append(v)
             else:
-                x, _ = uav.track.predict(self.scale.to_task_time(now))
+                x, _ = uav.track.predict(t)
                 pos.append(x[:2])
                 vel.append(x[2:])
                 w = w if newest is None else newest
             accel.append(w)
+            times.append(t)
         td = self.layout.clone()
         td.set(("agents", "pos"), torch.as_tensor(np.stack(pos), dtype=torch.float32)[None])
         td.set(("agents", "vel"), torch.as_tensor(np.stack(vel), dtype=torch.float32)[None])
@@ -499,7 +500,7 @@ class TwinServer:
                    torch.as_tensor(np.stack(accel), dtype=torch.float32)[None])
         td.set(("agents", "heading"), torch.tensor([[u.heading for u in self.uavs]]))
         td.set(("agents", "status"), torch.tensor([[u.status for u in self.uavs]]))
-        return td
+        return td, times
 
     def _with_history(self, obs: TensorDict) -> TensorDict:
         """`obs` with the neighbour window `[1, N, L, 5 K_obs]` the policy reads (what
@@ -523,7 +524,7 @@ class TwinServer:
                                 age_s=round(age, 3))
                 uav.acquired = True
             uav.stale = stale
-        state = self._mirror_state(now)
+        state, state_times = self._mirror_state(now)
         obs = self.mirror.reset(state, set_state=True, set_motion=True)
         tick = {"t": round(now, 3),
                 "age_s": [None if u.track.time is None else round(now - self._track_seconds(u), 3)
@@ -567,7 +568,8 @@ class TwinServer:
                               "command": vel[0, uav.index].tolist()})
             uav.commands += 1
             uav.max_command_age_s = max(uav.max_command_age_s, now - self._track_seconds(uav))
-            uav.pending_predictions.append((uav.state_time + task.dt, predicted_pos[uav.index]))
+            uav.pending_predictions.append((state_times[uav.index] + task.dt,
+                                            predicted_pos[uav.index]))
             tick["commanded"].append(uav.index)
         if self.learner is not None:
             self._learn(seen, action, state, tick)
