@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_t1rep_seed66=results/recipes/bcddpg_main_t1rep_seed66_best.pt']
+- save_trajectories=false

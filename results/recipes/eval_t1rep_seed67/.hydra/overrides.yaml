@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_t1rep_seed67=results/recipes/bcddpg_main_t1rep_seed67_best.pt']
+- save_trajectories=false
