@@ -1,0 +1,3 @@
+- policies=['bcddpg_sofine_from66=results/recipes/bcddpg_sofine_from66_best.pt','bcddpg_sofine_from67=results/recipes/bcddpg_sofine_from67_best.pt','bcddpg_task_seed66=results/recipes/bcddpg_main_t1rep_seed66_best.pt','bcddpg_task_seed67=results/recipes/bcddpg_main_t1rep_seed67_best.pt','bcddpg_so_seed53=results/recipes/bcddpg_so_seed53_best.pt','bcddpg_so_seed54=results/recipes/bcddpg_so_seed54_best.pt',apf_tight]
+- +task.velocity_omega=15.9
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_sofine_from66=results/recipes/bcddpg_sofine_from66_best.pt','bcddpg_sofine_from67=results/recipes/bcddpg_sofine_from67_best.pt']
+- save_trajectories=false
