@@ -19,6 +19,7 @@ from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
 TRAINING_SEED_LIMIT = 1_000_000  # evaluation layouts use seeds from here up
+EVAL_ON = ("training", "task")  # experiment.eval_on: with env.collision_margin | without
 RESTART_SEED_STRIDE = 100_000  # attempt k of a run with seed S trains with seed S + k * stride
 
 
@@ -106,6 +107,9 @@ class ExperimentConfig:
     eval_every_frames: int = 50_000  # periodic evaluation cadence
     eval_episodes: int = 100  # episodes of each periodic evaluation (M = env.n_obstacles)
     eval_seed: int = 2_000_000  # layout seed of the periodic evaluation
+    # the periodic evaluation flies the training task (env.collision_margin included) or the
+    # task itself, as flock-eval does; the best actor is chosen on it
+    eval_on: str = "training"
     checkpoint_every_frames: int = 50_000
     keep_checkpoints: int = 3  # the newest k are kept
     final_eval: bool = True  # run flock-eval on the trained policy at the end
@@ -248,6 +252,9 @@ class TrainConfig:
                                    f"{exp.stop_without_arrival_frames!r} must be >= 1 or null")
         if exp.restart_without_onset_frames is not None:
             self._validate_restarts()
+        if exp.eval_on not in EVAL_ON:
+            raise TrainConfigError(f"experiment.eval_on={exp.eval_on!r} must be one of "
+                                   f"{', '.join(EVAL_ON)}")
         max_f7 = exp.select_best_max_f7
         if max_f7 is not None and not 0 < max_f7 < math.inf:
             raise TrainConfigError(f"experiment.select_best_max_f7={max_f7!r} must be a finite "

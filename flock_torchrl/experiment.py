@@ -48,7 +48,8 @@ class Experiment:
         # exact resume needs the env's episodes in this process
         self.exact_resume = self.flocking and self.workers == 1
         self._build_learner(cfg.seed, exp.total_frames)
-        self.eval_task = self.task.replace(crash_on_collision=True)
+        validated = self.task if exp.eval_on == "training" else cfg.env.task_config()
+        self.eval_task = validated.replace(crash_on_collision=True)
         self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
                                        self.device)
         self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,

@@ -184,6 +184,7 @@ def test_paper_preset_uses_table_one():
     ("experiment.select_best_max_f7=0", "select_best_max_f7=0.0 must be a finite distance"),
     ("env=vmas_navigation algo.actor=mlp experiment.select_best_max_f7=0.05",
      "select_best_max_f7=0.05 reads the flocking task's F7; env.kind=vmas has none"),
+    ("experiment.eval_on=validation", "eval_on='validation' must be one of training, task"),
     ("experiment.select_best_min_f1=0.1",
      "select_best_min_f1=0.1 qualifies experiment.select_best_max_f7, which is null"),
     ("experiment.select_best_max_f7=0.05 experiment.select_best_min_f1=1.5",
@@ -536,6 +537,34 @@ def test_select_best_max_f7_picks_the_best_f1_of_the_tight_evaluations(tmp_path)
     assert logged_evaluations(tmp_path / "tight_and_learned") == evaluations
     assert learned.counters["best_eval_tight"] is False
     assert learned.counters["best_eval_frames"] == best_of_all[0]
+
+
+def test_eval_on_task_validates_on_the_task_s_own_distances_and_trains_alike(tmp_path):
+    """experiment.eval_on=task flies the periodic evaluation with the task's d1 and d3, as
+    flock-eval does, not the training task's (widened by env.collision_margin): the kept actor is
+    chosen on it. The training is the same either way."""
+    margin = ["env.collision_margin=0.015", "experiment.eval_every_frames=128"]
+    runs = {}
+    for on in ("training", "task"):  # each built and trained before the next (torch's RNG)
+        runs[on] = Experiment(train_config(*margin, f"experiment.eval_on={on}"), tmp_path / on)
+        runs[on].train()
+    task = runs["task"].cfg.env.task_config().replace(crash_on_collision=True)
+    assert (task.d1, task.d3) == (TaskConfig().d1, TaskConfig().d3) == (0.02, 0.02)
+    assert runs["task"].eval_task == task
+    assert runs["training"].eval_task == task.replace(d1=0.035, d3=0.035)
+    trained = [parameters(experiment) for experiment in runs.values()]
+    for name, value in trained[0].items():
+        assert torch.equal(value, trained[1][name]), name
+    collisions = {on: (tmp_path / on / "logs/train/scalars/eval/F3_collision_rate.csv")
+                  .read_text().split() for on in runs}
+    assert len(collisions["task"]) == 8 and collisions["task"] != collisions["training"]
+    # the last evaluation (at the budget's last frame) is the trained actor flown on the task
+    last_frame, last_f3 = collisions["task"][-1].split(",")
+    assert int(last_frame) == runs["task"].counters["frames"]
+    env = with_neighbour_history(FlockingEnv(num_envs=4, task=task), 4, "frames")
+    layouts = layouts_td(task, 4, runs["task"].cfg.experiment.eval_seed, torch.device("cpu"))
+    flown = evaluate_metrics(fly_episodes(env, runs["task"].algorithm.policy, layouts), task)
+    assert flown["F3_collision_rate"]["mean"] == pytest.approx(float(last_f3), abs=1e-6)
 
 
 def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):
