@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed58=results/recipes/bcddpg_main_evalontask_seed58_best.pt','bcddpg_main_evalontask_seed64=results/recipes/bcddpg_main_evalontask_seed64_best.pt','bcddpg_main_t1rep_seed58=results/recipes/bcddpg_main_t1rep_seed58_best.pt','bcddpg_main_t1rep_seed64=results/recipes/bcddpg_main_t1rep_seed64_best.pt']
+- save_trajectories=false
