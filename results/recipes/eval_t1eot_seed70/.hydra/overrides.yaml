@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed70=results/recipes/bcddpg_main_evalontask_seed70_best.pt',apf_tight]
+- save_trajectories=false

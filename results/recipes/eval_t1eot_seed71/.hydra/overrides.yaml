@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed71=results/recipes/bcddpg_main_evalontask_seed71_best.pt']
+- save_trajectories=false
