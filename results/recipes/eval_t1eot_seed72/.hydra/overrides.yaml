@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed72=results/recipes/bcddpg_main_evalontask_seed72_best.pt']
+- save_trajectories=false

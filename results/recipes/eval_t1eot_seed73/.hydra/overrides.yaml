@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed73=results/recipes/bcddpg_main_evalontask_seed73_best.pt']
+- save_trajectories=false
