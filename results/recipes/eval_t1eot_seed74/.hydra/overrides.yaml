@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed74=results/recipes/bcddpg_main_evalontask_seed74_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed75=results/recipes/bcddpg_main_evalontask_seed75_best.pt']
+- save_trajectories=false
