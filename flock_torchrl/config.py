@@ -7,6 +7,7 @@ import datetime
 import importlib.util
 import math
 from dataclasses import dataclass, field
+from collections.abc import Collection
 from typing import Any
 
 import torch
@@ -414,9 +415,12 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-RESUME_OVERRIDABLE = ("experiment.stop_after_frames", "experiment.max_wall_minutes",
-                      "experiment.stop_without_arrival_frames",
-                      "experiment.final_eval", "experiment.select_best", "threads")
+# settings a resume may change: those of the invocation come from its command line (or their
+# defaults); those of the run keep their saved values unless its command line gives them
+RESUME_INVOCATION = ("experiment.stop_after_frames", "threads")
+RESUME_RUN = ("experiment.max_wall_minutes", "experiment.stop_without_arrival_frames",
+              "experiment.final_eval", "experiment.select_best")
+RESUME_OVERRIDABLE = (*RESUME_INVOCATION, *RESUME_RUN)
 LOGGER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 
 
@@ -425,7 +429,7 @@ def check_resume_overrides(resume: str, overrides: list[str]) -> None:
     and takes only `RESUME_OVERRIDABLE` (and Hydra's own settings) from its command line."""
     taken = (*RESUME_OVERRIDABLE, "resume", "check_only")
     ignored = [o for o in overrides
-               if (key := o.lstrip("+~").split("=", 1)[0]) not in taken
+               if (key := override_key(o)) not in taken
                and not key.startswith("hydra")]
     if ignored:
         raise TrainConfigError(f"resume={resume!r} continues the run as it was configured; "
@@ -444,11 +448,18 @@ def train_config_from_hydra(cfg: DictConfig | dict, run_inputs: bool = True) -> 
     return config.validate(run_inputs)
 
 
-def resumed_config(saved: dict[str, Any], requested: TrainConfig) -> TrainConfig:
-    """The saved config of a run, with the few settings a resume may change taken from
-    `requested` (`RESUME_OVERRIDABLE`); everything else must stay as the run started."""
+def override_key(override: str) -> str:
+    """The dotted key a command-line override sets (`key=v`, `+key=v`, `~key`)."""
+    return override.lstrip("+~").split("=", 1)[0]
+
+
+def resumed_config(saved: dict[str, Any], requested: TrainConfig,
+                   given: Collection[str] = ()) -> TrainConfig:
+    """The saved config of a run, with the settings a resume may change taken from `requested`:
+    the invocation's (`RESUME_INVOCATION`) always, the run's (`RESUME_RUN`) where the resume's
+    command line gives them (`given`, dotted keys); everything else stays as the run started."""
     config = train_config_from_hydra(saved, run_inputs=False)
-    for dotted in RESUME_OVERRIDABLE:
+    for dotted in (*RESUME_INVOCATION, *(key for key in RESUME_RUN if key in given)):
         *parents, leaf = dotted.split(".")
         source, target = requested, config
         for name in parents:

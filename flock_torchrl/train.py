@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Collection
 from pathlib import Path
 
 import hydra
@@ -12,18 +13,19 @@ from flock_torchrl import CONF_DIR
 from flock_torchrl.checkpoint import (find_checkpoint, init_networks, read_saved_config, restore,
                                       run_folder)
 from flock_torchrl.config import (TrainConfig, TrainConfigError, check_resume_overrides,
-                                  resumed_config, train_config_from_hydra)
+                                  override_key, resumed_config, train_config_from_hydra)
 from flock_torchrl.experiment import STOP_SIGNALS, Experiment
 from flock_torchrl.fields import reports_errors
 from flock_torchrl.task import TaskConfigError
 
 
-def run(cfg: TrainConfig, run_dir: Path) -> dict:
-    """Train (or resume) `cfg` in `run_dir`; run the final evaluation when training finished."""
+def run(cfg: TrainConfig, run_dir: Path, given: Collection[str] = ()) -> dict:
+    """Train (or resume) `cfg` in `run_dir`; run the final evaluation when training finished.
+    `given`: the dotted keys set on the command line (a resume keeps the run's other settings)."""
     checkpoint = None
     if cfg.resume:
         checkpoint = find_checkpoint(cfg.resume)
-        cfg = resumed_config(read_saved_config(checkpoint), cfg)
+        cfg = resumed_config(read_saved_config(checkpoint), cfg, given)
         run_dir = run_folder(checkpoint)
     experiment = Experiment(cfg, run_dir)
     if checkpoint is not None:
@@ -50,16 +52,17 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    overrides = list(HydraConfig.get().overrides.task)
+    given = {override_key(o) for o in overrides}
     if cfg.get("resume"):  # before the composed config, which a resume mostly ignores
-        check_resume_overrides(cfg.resume, list(HydraConfig.get().overrides.task))
+        check_resume_overrides(cfg.resume, overrides)
     train_cfg = train_config_from_hydra(cfg)
     if train_cfg.check_only:
         if train_cfg.resume:
-            resumed_config(read_saved_config(find_checkpoint(train_cfg.resume)), train_cfg)
-        print(f"flock-train: settings checked, nothing trained "
-              f"({' '.join(HydraConfig.get().overrides.task)})")
+            resumed_config(read_saved_config(find_checkpoint(train_cfg.resume)), train_cfg, given)
+        print(f"flock-train: settings checked, nothing trained ({' '.join(overrides)})")
         return
-    stats = run(train_cfg, Path(HydraConfig.get().runtime.output_dir))
+    stats = run(train_cfg, Path(HydraConfig.get().runtime.output_dir), given)
     exit_if_signalled(stats)
 
 

@@ -16,8 +16,9 @@ from hydra import compose, initialize_config_dir
 from flock_torchrl import CONF_DIR
 from flock_torchrl.algorithms.ddpg import outside_spared
 from flock_torchrl.checkpoint import (find_checkpoint, load_trained_policy, read_algorithm_state,
-                                      restore)
-from flock_torchrl.config import LOGGER_MODULES, TrainConfigError, train_config_from_hydra
+                                      read_saved_config, restore)
+from flock_torchrl.config import (LOGGER_MODULES, TrainConfigError, resumed_config,
+                                  train_config_from_hydra)
 from flock_torchrl.evaluate import EvalConfig, EvalConfigError, evaluate
 from flock_torchrl.experiment import Experiment, TrainingDivergedError
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
@@ -773,6 +774,26 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
     assert not (tmp_path / "outputs").exists()
     (record,) = (run_dir / "resumes").iterdir()
     assert f"resume={run_dir}" in (record / ".hydra" / "overrides.yaml").read_text()
+    # settings of the run not on the resume's command line stay as saved, not as composed
+    experiment = read_saved_config(find_checkpoint(run_dir))["experiment"]
+    assert experiment["final_eval"] is False and experiment["max_wall_minutes"] is None
+    assert "final_eval: true" in (record / ".hydra" / "config.yaml").read_text()
+
+
+def test_a_resume_keeps_the_run_s_settings_unless_its_command_line_gives_them(tmp_path):
+    run(train_config("experiment.stop_after_frames=512", "experiment.max_wall_minutes=30",
+                     "experiment.stop_without_arrival_frames=5000", "threads=1"), tmp_path)
+    saved = read_saved_config(find_checkpoint(tmp_path))
+    requested = train_config(f"resume={tmp_path}", "experiment.final_eval=true", "threads=2")
+    kept = resumed_config(saved, requested)
+    assert (kept.experiment.final_eval, kept.experiment.max_wall_minutes,
+            kept.experiment.stop_without_arrival_frames) == (False, 30, 5000)
+    # the invocation's own settings are this command's
+    assert kept.experiment.stop_after_frames is None and kept.threads == 2
+    changed = resumed_config(saved, requested, {"experiment.final_eval",
+                                                "experiment.max_wall_minutes"})
+    assert (changed.experiment.final_eval, changed.experiment.max_wall_minutes,
+            changed.experiment.stop_without_arrival_frames) == (True, None, 5000)
 
 
 def test_sigint_stops_a_sweep_instead_of_going_on_to_its_next_job(tmp_path):
