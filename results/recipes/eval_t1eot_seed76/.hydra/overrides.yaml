@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed76=results/recipes/bcddpg_main_evalontask_seed76_best.pt']
+- save_trajectories=false

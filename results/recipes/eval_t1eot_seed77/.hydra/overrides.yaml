@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed77=results/recipes/bcddpg_main_evalontask_seed77_best.pt']
+- save_trajectories=false
