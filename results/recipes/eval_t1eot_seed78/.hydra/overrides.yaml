@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed78=results/recipes/bcddpg_main_evalontask_seed78_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed79=results/recipes/bcddpg_main_evalontask_seed79_best.pt']
+- save_trajectories=false
