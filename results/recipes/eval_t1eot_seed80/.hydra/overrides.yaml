@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed80=results/recipes/bcddpg_main_evalontask_seed80_best.pt']
+- save_trajectories=false

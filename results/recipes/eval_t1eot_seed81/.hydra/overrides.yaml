@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalontask_seed81=results/recipes/bcddpg_main_evalontask_seed81_best.pt']
+- save_trajectories=false
