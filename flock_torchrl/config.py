@@ -6,8 +6,8 @@ import dataclasses
 import datetime
 import importlib.util
 import math
-from dataclasses import dataclass, field
 from collections.abc import Collection
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
