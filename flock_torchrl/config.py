@@ -416,10 +416,11 @@ class TrainConfig:
 
 
 # settings a resume may change: those of the invocation come from its command line (or their
-# defaults); those of the run keep their saved values unless its command line gives them
-RESUME_INVOCATION = ("experiment.stop_after_frames", "threads")
-RESUME_RUN = ("experiment.max_wall_minutes", "experiment.stop_without_arrival_frames",
-              "experiment.final_eval", "experiment.select_best")
+# defaults; a resume of a run stopped without arrivals goes on); those of the run keep their
+# saved values unless its command line gives them
+RESUME_INVOCATION = ("experiment.stop_after_frames", "experiment.stop_without_arrival_frames",
+                     "threads")
+RESUME_RUN = ("experiment.max_wall_minutes", "experiment.final_eval", "experiment.select_best")
 RESUME_OVERRIDABLE = (*RESUME_INVOCATION, *RESUME_RUN)
 LOGGER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 

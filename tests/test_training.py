@@ -784,16 +784,18 @@ def test_a_resume_keeps_the_run_s_settings_unless_its_command_line_gives_them(tm
     run(train_config("experiment.stop_after_frames=512", "experiment.max_wall_minutes=30",
                      "experiment.stop_without_arrival_frames=5000", "threads=1"), tmp_path)
     saved = read_saved_config(find_checkpoint(tmp_path))
-    requested = train_config(f"resume={tmp_path}", "experiment.final_eval=true", "threads=2")
+    requested = train_config(f"resume={tmp_path}", "experiment.final_eval=true",
+                             "experiment.select_best=false", "threads=2")
     kept = resumed_config(saved, requested)
     assert (kept.experiment.final_eval, kept.experiment.max_wall_minutes,
-            kept.experiment.stop_without_arrival_frames) == (False, 30, 5000)
+            kept.experiment.select_best) == (False, 30, True)
     # the invocation's own settings are this command's
-    assert kept.experiment.stop_after_frames is None and kept.threads == 2
+    assert (kept.experiment.stop_after_frames, kept.experiment.stop_without_arrival_frames,
+            kept.threads) == (None, None, 2)
     changed = resumed_config(saved, requested, {"experiment.final_eval",
                                                 "experiment.max_wall_minutes"})
     assert (changed.experiment.final_eval, changed.experiment.max_wall_minutes,
-            changed.experiment.stop_without_arrival_frames) == (True, None, 5000)
+            changed.experiment.select_best) == (True, None, True)
 
 
 def test_sigint_stops_a_sweep_instead_of_going_on_to_its_next_job(tmp_path):
