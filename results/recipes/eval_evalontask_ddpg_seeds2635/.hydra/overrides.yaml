@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalontask_seed26=results/recipes/ddpg_main_evalontask_seed26_best.pt','ddpg_main_evalontask_seed35=results/recipes/ddpg_main_evalontask_seed35_best.pt','ddpg_margin25_rule_seed26=results/recipes/ddpg_margin25_rule_seed26_best.pt','ddpg_margin25_rule_seed35=results/recipes/ddpg_margin25_rule_seed35_best.pt']
+- save_trajectories=false
