@@ -20,7 +20,8 @@ from flock_torchrl.policies import POLICY_NAMES
 from flock_torchrl.task import TaskConfig, TaskConfigError
 
 TRAINING_SEED_LIMIT = 1_000_000  # evaluation layouts use seeds from here up
-EVAL_ON = ("training", "task")  # experiment.eval_on: with env.collision_margin | without
+# experiment.eval_on: with env.collision_margin | without | without, at every M of the protocol
+EVAL_ON = ("training", "task", "protocol")
 RESTART_SEED_STRIDE = 100_000  # attempt k of a run with seed S trains with seed S + k * stride
 
 
@@ -108,8 +109,9 @@ class ExperimentConfig:
     eval_every_frames: int = 50_000  # periodic evaluation cadence
     eval_episodes: int = 100  # episodes of each periodic evaluation (M = env.n_obstacles)
     eval_seed: int = 2_000_000  # layout seed of the periodic evaluation
-    # the periodic evaluation flies the training task (env.collision_margin included) or the
-    # task itself, as flock-eval does; the best actor is chosen on it
+    # the periodic evaluation flies the training task (env.collision_margin included), the
+    # task itself as flock-eval does, or the task at every M of final_eval_obstacles (an equal
+    # share of eval_episodes each); the best actor is chosen on it
     eval_on: str = "training"
     checkpoint_every_frames: int = 50_000
     keep_checkpoints: int = 3  # the newest k are kept
@@ -256,6 +258,12 @@ class TrainConfig:
         if exp.eval_on not in EVAL_ON:
             raise TrainConfigError(f"experiment.eval_on={exp.eval_on!r} must be one of "
                                    f"{', '.join(EVAL_ON)}")
+        counts = exp.final_eval_obstacles
+        if exp.eval_on == "protocol" and (not counts or exp.eval_episodes % len(counts)):
+            raise TrainConfigError(f"experiment.eval_episodes={exp.eval_episodes} must be a "
+                                   f"multiple of the {len(counts)} counts of experiment."
+                                   f"final_eval_obstacles={counts!r} with experiment.eval_on="
+                                   f"protocol (an equal share at each M)")
         max_f7 = exp.select_best_max_f7
         if max_f7 is not None and not 0 < max_f7 < math.inf:
             raise TrainConfigError(f"experiment.select_best_max_f7={max_f7!r} must be a finite "

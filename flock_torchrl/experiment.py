@@ -20,7 +20,7 @@ from flock_torchrl.config import TrainConfig, TrainConfigError, attempt_seed
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.factory import env_info_for, make_training_env
 from flock_torchrl.metrics import evaluate_metrics
-from flock_torchrl.rollout import fly_episodes, layouts_td
+from flock_torchrl.rollout import fly_episodes, layouts_td, mixed_layouts_td
 from flock_torchrl.run_logger import RunLogger
 
 
@@ -50,8 +50,13 @@ class Experiment:
         self._build_learner(cfg.seed, exp.total_frames)
         validated = self.task if exp.eval_on == "training" else cfg.env.task_config()
         self.eval_task = validated.replace(crash_on_collision=True)
-        self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
-                                       self.device)
+        if exp.eval_on == "protocol":
+            self.eval_task = self.eval_task.replace(n_obstacles=max(exp.final_eval_obstacles))
+            self.eval_layouts = mixed_layouts_td(self.eval_task, exp.final_eval_obstacles,
+                                                 exp.eval_episodes, exp.eval_seed, self.device)
+        else:
+            self.eval_layouts = layouts_td(self.eval_task, exp.eval_episodes, exp.eval_seed,
+                                           self.device)
         self.counters = {"frames": 0, "updates": 0, "batches": 0, "train_seconds": 0.0,
                          "last_eval_frames": 0, "last_checkpoint_frames": 0, "train_arrivals": 0,
                          "restarts": 0, "attempt_start_frames": 0, "attempt_onset": False}

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from flock_torchrl.envs.flocking import FlockingEnv
-from flock_torchrl.envs.layout import sample_layouts
+from flock_torchrl.envs.layout import parked_obstacle_centre, sample_layouts
 from flock_torchrl.task import TaskConfig
 
 STATE_KEYS = (("agents", "pos"), ("agents", "vel"), ("agents", "heading"), ("agents", "status"),
@@ -23,6 +23,29 @@ def layouts_td(task: TaskConfig, count: int, seed: int, device="cpu") -> TensorD
     return TensorDict({"agents": TensorDict({"pos": lay.agent_pos}, batch_size=[count, task.n_agents]),
                        "target_pos": lay.target_pos, "obstacle_pos": lay.obstacle_pos,
                        "obstacle_radius": lay.obstacle_radius}, batch_size=[count], device=device)
+
+
+def mixed_layouts_td(task: TaskConfig, obstacle_counts: list[int], count: int, seed: int,
+                     device="cpu") -> TensorDict:
+    """`count` layouts, an equal share at each M of `obstacle_counts` (in that order, drawn from
+    one generator seeded with `seed`), for `task.replace(n_obstacles=max(obstacle_counts))`: a
+    layout with fewer obstacles parks its unused slots as `n_obstacles_min` does."""
+    if not obstacle_counts or count % len(obstacle_counts):
+        raise ValueError(f"count={count} must be a multiple of the {len(obstacle_counts)} "
+                         f"obstacle counts {obstacle_counts}")
+    generator = torch.Generator(device=device).manual_seed(seed)
+    slots, share = max(obstacle_counts), count // len(obstacle_counts)
+    parts = []
+    for m in obstacle_counts:
+        lay = sample_layouts(task.replace(n_obstacles=m), share, generator, device)
+        pos = parked_obstacle_centre(task).to(device).expand(share, slots, 2).clone()
+        radius = torch.zeros(share, slots, device=device)
+        pos[:, :m], radius[:, :m] = lay.obstacle_pos, lay.obstacle_radius
+        parts.append(TensorDict({"agents": TensorDict({"pos": lay.agent_pos},
+                                                      batch_size=[share, task.n_agents]),
+                                 "target_pos": lay.target_pos, "obstacle_pos": pos,
+                                 "obstacle_radius": radius}, batch_size=[share], device=device))
+    return torch.cat(parts)
 
 
 @torch.no_grad()

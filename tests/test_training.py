@@ -25,7 +25,7 @@ from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.envs.layout import present_obstacles
 from flock_torchrl.metrics import evaluate_metrics
 from flock_torchrl.policies import make_policy
-from flock_torchrl.rollout import fly_episodes, layouts_td
+from flock_torchrl.rollout import fly_episodes, layouts_td, mixed_layouts_td
 from flock_torchrl.task import TaskConfig
 from flock_torchrl.train import run
 
@@ -185,7 +185,13 @@ def test_paper_preset_uses_table_one():
     ("experiment.select_best_max_f7=0", "select_best_max_f7=0.0 must be a finite distance"),
     ("env=vmas_navigation algo.actor=mlp experiment.select_best_max_f7=0.05",
      "select_best_max_f7=0.05 reads the flocking task's F7; env.kind=vmas has none"),
-    ("experiment.eval_on=validation", "eval_on='validation' must be one of training, task"),
+    ("experiment.eval_on=validation",
+     "eval_on='validation' must be one of training, task, protocol"),
+    ("experiment.eval_on=protocol experiment.eval_episodes=100",
+     "eval_episodes=100 must be a multiple of the 6 counts of experiment.final_eval_obstacles="
+     r"\[5, 6, 7, 8, 9, 10\] with experiment.eval_on=protocol"),
+    ("experiment.eval_on=protocol experiment.final_eval_obstacles=[]",
+     "eval_episodes=4 must be a multiple of the 0 counts"),
     ("experiment.select_best_min_f1=0.1",
      "select_best_min_f1=0.1 qualifies experiment.select_best_max_f7, which is null"),
     ("experiment.select_best_max_f7=0.05 experiment.select_best_min_f1=1.5",
@@ -566,6 +572,47 @@ def test_eval_on_task_validates_on_the_task_s_own_distances_and_trains_alike(tmp
     layouts = layouts_td(task, 4, runs["task"].cfg.experiment.eval_seed, torch.device("cpu"))
     flown = evaluate_metrics(fly_episodes(env, runs["task"].algorithm.policy, layouts), task)
     assert flown["F3_collision_rate"]["mean"] == pytest.approx(float(last_f3), abs=1e-6)
+
+
+def test_eval_on_protocol_validates_an_equal_share_at_every_m_and_trains_alike(tmp_path):
+    """experiment.eval_on=protocol flies the periodic evaluation on the task's own distances with
+    an equal share of its episodes at each M of final_eval_obstacles, the unused obstacle slots
+    parked: each share flies as it does alone at its M. The training is that of eval_on=task."""
+    setting = ["env.collision_margin=0.015", "experiment.eval_every_frames=512",
+               "experiment.eval_episodes=6", "experiment.final_eval_obstacles=[2,4,6]"]
+    runs = {}
+    for on in ("task", "protocol"):  # each built and trained before the next (torch's RNG)
+        runs[on] = Experiment(train_config(*setting, f"experiment.eval_on={on}"), tmp_path / on)
+        runs[on].train()
+    trained = [parameters(experiment) for experiment in runs.values()]
+    for name, value in trained[0].items():
+        assert torch.equal(value, trained[1][name]), name
+    protocol = runs["protocol"]
+    task = protocol.cfg.env.task_config().replace(crash_on_collision=True)
+    assert protocol.eval_task == task.replace(n_obstacles=6)
+    assert present_obstacles(protocol.eval_layouts["obstacle_radius"]).tolist() == [2, 2, 4, 4,
+                                                                                    6, 6]
+    logged = (tmp_path / "protocol/logs/train/scalars/eval/F8_normalized_velocity.csv")
+    last_frame, last_f8 = logged.read_text().split()[-1].split(",")
+    assert int(last_frame) == protocol.counters["frames"]
+    policy = protocol.algorithm.policy
+    env = with_neighbour_history(FlockingEnv(num_envs=6, task=protocol.eval_task), 4, "frames")
+    mixed = fly_episodes(env, policy, protocol.eval_layouts)
+    f8 = evaluate_metrics(mixed, protocol.eval_task)["F8_normalized_velocity"]["mean"]
+    assert f8 == pytest.approx(float(last_f8), abs=1e-6) and f8 > 0
+    for share, m in enumerate((2, 4, 6)):  # each share alone, on an env of its M, unpadded
+        layouts = protocol.eval_layouts[2 * share:2 * share + 2].clone()
+        layouts["obstacle_pos"] = layouts["obstacle_pos"][:, :m]
+        layouts["obstacle_radius"] = layouts["obstacle_radius"][:, :m]
+        env = with_neighbour_history(FlockingEnv(num_envs=2, task=task.replace(n_obstacles=m)),
+                                     4, "frames")
+        alone = fly_episodes(env, policy, layouts)
+        assert torch.allclose(alone["agents", "pos"],
+                              mixed["agents", "pos"][2 * share:2 * share + 2], atol=1e-6), m
+    again = mixed_layouts_td(protocol.eval_task, [2, 4, 6], 6, protocol.cfg.experiment.eval_seed)
+    assert (again == protocol.eval_layouts).all()
+    with pytest.raises(ValueError, match="count=5 must be a multiple of the 3 obstacle counts"):
+        mixed_layouts_td(protocol.eval_task, [2, 4, 6], 5, 0)
 
 
 def test_a_run_that_starts_learning_in_time_is_not_restarted(tmp_path):

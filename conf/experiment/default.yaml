@@ -24,7 +24,7 @@ collector_workers: 1  # > 1: that many collector processes (MultiSyncCollector),
 eval_every_frames: 50000  # periodic evaluation (deterministic policy, crashes on)
 eval_episodes: 100  # episodes of each periodic evaluation, M = env.n_obstacles
 eval_seed: 2000000  # layout seed of the periodic evaluation
-eval_on: training  # the periodic evaluation (and the kept actor's choice) flies: training, the training task (env.collision_margin included) | task, the task's own d1 and d3 as flock-eval flies them
+eval_on: training  # the periodic evaluation (and the kept actor's choice) flies: training, the training task (env.collision_margin included) | task, the task's own d1 and d3 as flock-eval flies them | protocol, the task at every M of final_eval_obstacles, an equal share of eval_episodes each
 checkpoint_every_frames: 50000  # also at the end and on SIGINT / SIGTERM
 keep_checkpoints: 3  # newest checkpoints kept
 final_eval: true  # evaluate the trained policy (flock-eval protocol) when training ends
