@@ -1,0 +1,23 @@
+policies:
+- bcddpg_main_evalonprotocol_seed70=results/recipes/bcddpg_main_evalonprotocol_seed70_best.pt
+- bcddpg_main_evalonprotocol_seed71=results/recipes/bcddpg_main_evalonprotocol_seed71_best.pt
+- bcddpg_main_evalonprotocol_seed72=results/recipes/bcddpg_main_evalonprotocol_seed72_best.pt
+- bcddpg_main_evalonprotocol_seed73=results/recipes/bcddpg_main_evalonprotocol_seed73_best.pt
+n_obstacles:
+- 5
+- 6
+- 7
+- 8
+- 9
+- 10
+episodes: 500
+n_agents: 6
+seed: 1000000
+batch_size: 500
+device: cpu
+threads: 1
+task: {}
+scene_obstacles: 8
+scene_seed: 7
+save_trajectories: false
+check_only: false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed70=results/recipes/bcddpg_main_evalonprotocol_seed70_best.pt','bcddpg_main_evalonprotocol_seed71=results/recipes/bcddpg_main_evalonprotocol_seed71_best.pt','bcddpg_main_evalonprotocol_seed72=results/recipes/bcddpg_main_evalonprotocol_seed72_best.pt','bcddpg_main_evalonprotocol_seed73=results/recipes/bcddpg_main_evalonprotocol_seed73_best.pt']
+- save_trajectories=false
