@@ -22,7 +22,7 @@ tau: 0.01  # soft target update rate (paper: 0.01)
 max_grad_norm: 10.0  # gradient-norm clip for each optimizer; null: no clipping
 collector_workers: 1  # > 1: that many collector processes (MultiSyncCollector), env.num_envs episodes each
 eval_every_frames: 50000  # periodic evaluation (deterministic policy, crashes on)
-eval_episodes: 100  # episodes of each periodic evaluation, M = env.n_obstacles
+eval_episodes: 100  # episodes of each periodic evaluation, M = env.n_obstacles (eval_on=protocol: in all, an equal share at each M)
 eval_seed: 2000000  # layout seed of the periodic evaluation
 eval_on: training  # the periodic evaluation (and the kept actor's choice) flies: training, the training task (env.collision_margin included) | task, the task's own d1 and d3 as flock-eval flies them | protocol, the task at every M of final_eval_obstacles, an equal share of eval_episodes each
 checkpoint_every_frames: 50000  # also at the end and on SIGINT / SIGTERM
