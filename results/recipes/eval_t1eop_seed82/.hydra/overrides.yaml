@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed82=results/recipes/bcddpg_main_evalonprotocol_seed82_best.pt',apf_tight]
+- save_trajectories=false
