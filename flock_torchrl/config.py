@@ -107,7 +107,8 @@ class ExperimentConfig:
     max_grad_norm: float | None = 10.0  # gradient clipping; null: none
     collector_workers: int = 1  # > 1: torchrl MultiSyncCollector, env.num_envs episodes each
     eval_every_frames: int = 50_000  # periodic evaluation cadence
-    eval_episodes: int = 100  # episodes of each periodic evaluation (M = env.n_obstacles)
+    # episodes of each periodic evaluation at M = env.n_obstacles (eval_on=protocol: in all)
+    eval_episodes: int = 100
     eval_seed: int = 2_000_000  # layout seed of the periodic evaluation
     # the periodic evaluation flies the training task (env.collision_margin included), the
     # task itself as flock-eval does, or the task at every M of final_eval_obstacles (an equal

@@ -9,20 +9,26 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from flock_torchrl.envs.flocking import FlockingEnv
-from flock_torchrl.envs.layout import parked_obstacle_centre, sample_layouts
+from flock_torchrl.envs.layout import Layouts, parked_obstacle_centre, sample_layouts
 from flock_torchrl.task import TaskConfig
 
 STATE_KEYS = (("agents", "pos"), ("agents", "vel"), ("agents", "heading"), ("agents", "status"),
               ("agents", "has_collided"), "target_pos", "obstacle_pos", "obstacle_radius")
 
 
+def reset_td(lay: Layouts) -> TensorDict:
+    """`lay` as a reset tensordict `[count]` (`FlockingEnv.reset(td, set_state=True)`)."""
+    count, n_agents = lay.agent_pos.shape[:2]
+    return TensorDict({"agents": TensorDict({"pos": lay.agent_pos}, batch_size=[count, n_agents]),
+                       "target_pos": lay.target_pos, "obstacle_pos": lay.obstacle_pos,
+                       "obstacle_radius": lay.obstacle_radius}, batch_size=[count],
+                      device=lay.agent_pos.device)
+
+
 def layouts_td(task: TaskConfig, count: int, seed: int, device="cpu") -> TensorDict:
     """`count` layouts drawn from a generator seeded with `seed`, as a reset tensordict `[count]`."""
     generator = torch.Generator(device=device).manual_seed(seed)
-    lay = sample_layouts(task, count, generator, device)
-    return TensorDict({"agents": TensorDict({"pos": lay.agent_pos}, batch_size=[count, task.n_agents]),
-                       "target_pos": lay.target_pos, "obstacle_pos": lay.obstacle_pos,
-                       "obstacle_radius": lay.obstacle_radius}, batch_size=[count], device=device)
+    return reset_td(sample_layouts(task, count, generator, device))
 
 
 def mixed_layouts_td(task: TaskConfig, obstacle_counts: list[int], count: int, seed: int,
@@ -41,10 +47,7 @@ def mixed_layouts_td(task: TaskConfig, obstacle_counts: list[int], count: int, s
         pos = parked_obstacle_centre(task).to(device).expand(share, slots, 2).clone()
         radius = torch.zeros(share, slots, device=device)
         pos[:, :m], radius[:, :m] = lay.obstacle_pos, lay.obstacle_radius
-        parts.append(TensorDict({"agents": TensorDict({"pos": lay.agent_pos},
-                                                      batch_size=[share, task.n_agents]),
-                                 "target_pos": lay.target_pos, "obstacle_pos": pos,
-                                 "obstacle_radius": radius}, batch_size=[share], device=device))
+        parts.append(reset_td(Layouts(lay.target_pos, lay.agent_pos, pos, radius)))
     return torch.cat(parts)
 
 
