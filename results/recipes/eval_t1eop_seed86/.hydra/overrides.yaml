@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed86=results/recipes/bcddpg_main_evalonprotocol_seed86_best.pt']
+- save_trajectories=false

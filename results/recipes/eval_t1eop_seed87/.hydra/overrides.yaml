@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed87=results/recipes/bcddpg_main_evalonprotocol_seed87_best.pt']
+- save_trajectories=false
