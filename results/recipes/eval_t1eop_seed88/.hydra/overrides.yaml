@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed88=results/recipes/bcddpg_main_evalonprotocol_seed88_best.pt']
+- save_trajectories=false

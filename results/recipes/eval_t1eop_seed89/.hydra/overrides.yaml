@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed89=results/recipes/bcddpg_main_evalonprotocol_seed89_best.pt']
+- save_trajectories=false
