@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed90=results/recipes/bcddpg_main_evalonprotocol_seed90_best.pt']
+- save_trajectories=false

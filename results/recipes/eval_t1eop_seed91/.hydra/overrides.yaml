@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed91=results/recipes/bcddpg_main_evalonprotocol_seed91_best.pt']
+- save_trajectories=false
