@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed92=results/recipes/bcddpg_main_evalonprotocol_seed92_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_evalonprotocol_seed93=results/recipes/bcddpg_main_evalonprotocol_seed93_best.pt']
+- save_trajectories=false
