@@ -34,7 +34,7 @@ TINY = ["env.num_envs=8", "experiment.total_frames=1024", "experiment.frames_per
         "experiment.batch_size=64", "experiment.buffer_size=4000",
         "experiment.eval_every_frames=512", "experiment.eval_episodes=4",
         "experiment.checkpoint_every_frames=512", "experiment.final_eval=false",
-        "experiment.max_wall_minutes=null"]
+        "experiment.max_wall_minutes=null", "experiment.eval_on=training"]
 
 
 def train_config(*overrides):
@@ -117,20 +117,25 @@ def test_rule_presets_equal_the_fresh_seed_test_s_commands(preset, spelled_out):
     assert from_preset.env.collision_margin == 0.005 and from_preset.env.n_obstacles == 6
 
 
-@pytest.mark.parametrize("algo, preset", [("bcddpg", "m6_margin_rule"),
-                                          ("ddpg", "m6_averaged_margin_rule")])
-def test_the_main_job_trains_the_fresh_seed_test_s_recipe(algo, preset):
+# BCDDPG's recipe adds the kept actor's choice of the planned test that claimed T1
+# (results/recipes/prereg_t1_evalonprotocol.md) to the fresh-seed test's preset
+@pytest.mark.parametrize("algo, preset, choice", [
+    ("bcddpg", "m6_margin_rule", ["experiment.eval_on=protocol", "experiment.eval_episodes=240"]),
+    ("ddpg", "m6_averaged_margin_rule", [])])
+def test_the_main_job_trains_the_fresh_seed_test_s_recipe(algo, preset, choice):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         def composed(*overrides):
             return train_config_from_hydra(compose("config", overrides=[f"algo={algo}",
                                                                          *overrides]))
-        main, tested, r200 = composed(), composed(f"experiment={preset}"), composed("experiment=r200")
+        main, tested = composed(), composed(f"experiment={preset}", *choice)
+        r200 = composed("experiment=r200")
         quick, paper = composed("experiment=quick"), composed("experiment=paper")
     assert main == tested
     assert (quick.algo, quick.env) == (main.algo, main.env)
     assert quick.experiment.restart_without_onset_frames == 610000  # past quick's 40k frames
-    assert r200.experiment == dataclasses.replace(main.experiment,
-                                                  restart_without_onset_frames=None)
+    assert quick.experiment.eval_on == main.experiment.eval_on
+    assert r200.experiment == dataclasses.replace(
+        main.experiment, restart_without_onset_frames=None, eval_on="training", eval_episodes=100)
     assert (r200.env.collision_margin, r200.algo["policy_average_tau"]) == (0.0, 0.0)
     assert r200.algo["network"]["coupler_widths"] == [128, 128]
     assert (paper.env.collision_margin, paper.algo["action_penalty_free"]) == (0.0, 0.0)

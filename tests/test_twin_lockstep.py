@@ -230,7 +230,8 @@ def test_continual_update_fine_tunes_the_policy_in_service(source, tmp_path):
                  "experiment.updates_per_batch=2", "experiment.batch_size=64",
                  "experiment.buffer_size=4000", "experiment.eval_every_frames=512",
                  "experiment.eval_episodes=2", "experiment.checkpoint_every_frames=512",
-                 "experiment.final_eval=false", "experiment.max_wall_minutes=null"]
+                 "experiment.final_eval=false", "experiment.max_wall_minutes=null",
+                 "experiment.eval_on=training"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = train_config_from_hydra(compose("config", overrides=overrides))
     train(cfg, tmp_path / "run")
@@ -352,7 +353,8 @@ def test_continual_update_can_run_beside_the_control_loop(tmp_path):
                  "experiment.updates_per_batch=1", "experiment.batch_size=32",
                  "experiment.buffer_size=2000", "experiment.eval_every_frames=256",
                  "experiment.eval_episodes=2", "experiment.checkpoint_every_frames=256",
-                 "experiment.final_eval=false", "experiment.max_wall_minutes=null"]
+                 "experiment.final_eval=false", "experiment.max_wall_minutes=null",
+                 "experiment.eval_on=training"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         train(train_config_from_hydra(compose("config", overrides=overrides)), tmp_path / "run")
     before = torch.load(tmp_path / "run" / "policy.pt", weights_only=False)["actor"]
