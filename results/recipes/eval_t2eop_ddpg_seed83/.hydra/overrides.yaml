@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed83=results/recipes/ddpg_main_evalonprotocol_seed83_best.pt']
+- save_trajectories=false
