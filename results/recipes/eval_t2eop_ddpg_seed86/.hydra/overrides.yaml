@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed86=results/recipes/ddpg_main_evalonprotocol_seed86_best.pt']
+- save_trajectories=false

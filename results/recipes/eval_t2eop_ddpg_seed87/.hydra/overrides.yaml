@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed87=results/recipes/ddpg_main_evalonprotocol_seed87_best.pt']
+- save_trajectories=false
