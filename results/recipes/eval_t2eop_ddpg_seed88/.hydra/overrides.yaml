@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed88=results/recipes/ddpg_main_evalonprotocol_seed88_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed89=results/recipes/ddpg_main_evalonprotocol_seed89_best.pt']
+- save_trajectories=false
