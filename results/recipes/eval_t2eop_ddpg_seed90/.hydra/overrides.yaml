@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed90=results/recipes/ddpg_main_evalonprotocol_seed90_best.pt']
+- save_trajectories=false

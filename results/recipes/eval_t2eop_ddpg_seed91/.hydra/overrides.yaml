@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed91=results/recipes/ddpg_main_evalonprotocol_seed91_best.pt']
+- save_trajectories=false
