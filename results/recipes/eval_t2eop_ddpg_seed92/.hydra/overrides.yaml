@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed92=results/recipes/ddpg_main_evalonprotocol_seed92_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['ddpg_main_evalonprotocol_seed93=results/recipes/ddpg_main_evalonprotocol_seed93_best.pt']
+- save_trajectories=false
