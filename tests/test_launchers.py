@@ -706,3 +706,49 @@ def test_plot_learning_curves_script_names_a_run_without_the_metric(tmp_path):
                              capture_output=True, text=True, timeout=120)
     assert missing.returncode != 0 and "has no logged eval/F1_arrival_rate" in missing.stderr
     assert not (tmp_path / "none.png").exists()
+
+
+def test_compare_tests_reads_the_committed_planned_tests(tmp_path):
+    """launch/compare_tests.py on two committed merged reports: each group's mean over all its
+    seeds and over those with F1 >= 0.5 at M = 6, the report's own Welch p; an ambiguous report
+    and an unknown group are refused by name."""
+    import json
+    import statistics
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "launch" / "compare_tests.py"
+    recipes = root / "results" / "recipes"
+    out = tmp_path / "across.json"
+    result = run_script(script, out, f"fresh={recipes / 'm6_margin25_rule_fresh.json'}",
+                        f"connect={recipes / 'connect.json'}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads(out.read_text())["tests"]
+    assert json.loads(out.read_text())["command"].startswith(f"python launch/compare_tests.py {out}")
+    for name, source in (("fresh", "m6_margin25_rule_fresh.json"), ("connect", "connect.json")):
+        payload = json.loads((recipes / source).read_text())
+        a, b = summary[name]["groups"]
+        assert a.startswith("bcddpg") and b.startswith("ddpg")
+        for group in (a, b):
+            labels = [label for label in payload["metrics"] if label.startswith(group + "_seed")]
+            f1 = {m: [payload["metrics"][label][m]["F1_arrival_rate"]["mean"] for label in labels]
+                  for m in ("6", "10")}
+            learned = [i for i, value in enumerate(f1["6"]) if value >= 0.5]
+            assert summary[name]["learned"][group] == len(learned)
+            for m in ("6", "10"):
+                row = summary[name]["by_m"][m][group]
+                assert row["mean_all"] == statistics.mean(f1[m])
+                assert row["mean_learned"] == statistics.mean(f1[m][i] for i in learned)
+        assert summary[name]["by_m"]["6"]["p_a_above_b"] == \
+            payload["comparisons"][f"{a} vs {b}"]["6"]["F1_arrival_rate"]["p_greater"]
+    assert summary["connect"]["learned"] == {"bcddpg_connect": 10, "ddpg_connect": 10}
+    assert "| connect | 10/12, 10/12 |" in result.stdout
+
+    two_stage = recipes / "m6_margin25_12seeds.json"
+    refused = run_script(script, tmp_path / "no.json", f"t={two_stage}")
+    assert refused.returncode != 0 and "has 3 comparisons" in refused.stderr
+    refused = run_script(script, tmp_path / "no.json",
+                         f"t={two_stage}:bcddpg_c128,ddpg_margin25")
+    assert refused.returncode != 0 and "no seed group 'bcddpg_c128'" in refused.stderr
+    refused = run_script(script, tmp_path / "no.json", str(two_stage))
+    assert refused.returncode != 0 and "is not NAME=MERGED.json" in refused.stderr
+    assert not (tmp_path / "no.json").exists()
