@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_f7lim_seed88=results/recipes/bcddpg_main_f7lim_seed88_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_f7lim_seed92=results/recipes/bcddpg_main_f7lim_seed92_best.pt']
+- save_trajectories=false

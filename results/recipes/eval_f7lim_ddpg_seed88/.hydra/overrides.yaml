@@ -1,0 +1,2 @@
+- policies=['ddpg_main_f7lim_seed88=results/recipes/ddpg_main_f7lim_seed88_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['ddpg_main_f7lim_seed92=results/recipes/ddpg_main_f7lim_seed92_best.pt']
+- save_trajectories=false
