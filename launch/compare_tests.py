@@ -24,7 +24,7 @@ from flock_torchrl.results import read_json, seed_groups, write_json_atomic
 F1 = "F1_arrival_rate"
 
 
-def test_groups(payload: dict, spec: str | None, source: str) -> tuple[str, str]:
+def groups_of(payload: dict, spec: str | None, source: str) -> tuple[str, str]:
     if spec is not None:
         a, _, b = spec.partition(",")
         return a, b
@@ -44,6 +44,10 @@ def summarize(payload: dict, a: str, b: str, obstacles: list[str], learned_f1: f
     for name in (a, b):
         if name not in groups:
             raise SystemExit(f"compare_tests: no seed group {name!r}; groups: {sorted(groups)}")
+    counts = metrics[groups[a][0]]
+    for m in (learned_at, *obstacles):
+        if m not in counts:
+            raise SystemExit(f"compare_tests: no M = {m!r} in the report; it has {sorted(counts)}")
     learned = {name: [label for label in groups[name]
                       if metrics[label][learned_at][F1]["mean"] >= learned_f1]
                for name in (a, b)}
@@ -79,7 +83,7 @@ def main() -> None:
             raise SystemExit(f"compare_tests: {spec!r} is not NAME=MERGED.json[:A,B]")
         path, _, groups = rest.partition(":")
         payload = read_json(Path(path))
-        a, b = test_groups(payload, groups or None, path)
+        a, b = groups_of(payload, groups or None, path)
         result["tests"][name] = {"source": path, **summarize(
             payload, a, b, args.obstacles, args.learned_f1, args.learned_at)}
     result["command"] = "python launch/compare_tests.py " + shlex.join(sys.argv[1:])

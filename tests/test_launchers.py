@@ -722,8 +722,9 @@ def test_compare_tests_reads_the_committed_planned_tests(tmp_path):
     result = run_script(script, out, f"fresh={recipes / 'm6_margin25_rule_fresh.json'}",
                         f"connect={recipes / 'connect.json'}")
     assert result.returncode == 0, result.stderr[-3000:]
-    summary = json.loads(out.read_text())["tests"]
-    assert json.loads(out.read_text())["command"].startswith(f"python launch/compare_tests.py {out}")
+    written = json.loads(out.read_text())
+    assert written["command"].startswith(f"python launch/compare_tests.py {out} fresh=")
+    summary = written["tests"]
     for name, source in (("fresh", "m6_margin25_rule_fresh.json"), ("connect", "connect.json")):
         payload = json.loads((recipes / source).read_text())
         a, b = summary[name]["groups"]
@@ -751,4 +752,7 @@ def test_compare_tests_reads_the_committed_planned_tests(tmp_path):
     assert refused.returncode != 0 and "no seed group 'bcddpg_c128'" in refused.stderr
     refused = run_script(script, tmp_path / "no.json", str(two_stage))
     assert refused.returncode != 0 and "is not NAME=MERGED.json" in refused.stderr
+    refused = run_script(script, tmp_path / "no.json", f"t={recipes / 'connect.json'}",
+                         "--obstacles", "6", "11")
+    assert refused.returncode != 0 and "no M = '11' in the report" in refused.stderr
     assert not (tmp_path / "no.json").exists()
