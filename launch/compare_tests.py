@@ -44,10 +44,15 @@ def summarize(payload: dict, a: str, b: str, obstacles: list[str], learned_f1: f
     for name in (a, b):
         if name not in groups:
             raise SystemExit(f"compare_tests: no seed group {name!r}; groups: {sorted(groups)}")
-    counts = metrics[groups[a][0]]
+    reported_m = sorted(metrics[groups[a][0]])
     for m in (learned_at, *obstacles):
-        if m not in counts:
-            raise SystemExit(f"compare_tests: no M = {m!r} in the report; it has {sorted(counts)}")
+        if m not in reported_m:
+            raise SystemExit(f"compare_tests: no M = {m!r} in the report; it has {reported_m}")
+
+    def mean_f1(labels: list[str], m: str) -> float | None:
+        return statistics.mean(metrics[label][m][F1]["mean"] for label in labels) \
+            if labels else None
+
     learned = {name: [label for label in groups[name]
                       if metrics[label][learned_at][F1]["mean"] >= learned_f1]
                for name in (a, b)}
@@ -56,13 +61,8 @@ def summarize(payload: dict, a: str, b: str, obstacles: list[str], learned_f1: f
     for m in obstacles:
         row = {}
         for name in (a, b):
-            row[name] = {
-                "mean_all": statistics.mean(metrics[label][m][F1]["mean"]
-                                            for label in groups[name]),
-                "mean_learned": statistics.mean(metrics[label][m][F1]["mean"]
-                                                for label in learned[name])
-                if learned[name] else None,
-            }
+            row[name] = {"mean_all": mean_f1(groups[name], m),
+                         "mean_learned": mean_f1(learned[name], m)}
         row["p_a_above_b"] = comparison.get(m, {}).get(F1, {}).get("p_greater")
         out["by_m"][m] = row
     return out

@@ -710,8 +710,8 @@ def test_plot_learning_curves_script_names_a_run_without_the_metric(tmp_path):
 
 def test_compare_tests_reads_the_committed_planned_tests(tmp_path):
     """launch/compare_tests.py on two committed merged reports: each group's mean over all its
-    seeds and over those with F1 >= 0.5 at M = 6, the report's own Welch p; an ambiguous report
-    and an unknown group are refused by name."""
+    seeds and over those with F1 >= 0.5 at M = 6, the report's own Welch p; an ambiguous report,
+    an unknown group, a spec without NAME= and an M the report lacks are refused by name."""
     import json
     import statistics
 
