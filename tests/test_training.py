@@ -117,12 +117,13 @@ def test_rule_presets_equal_the_fresh_seed_test_s_commands(preset, spelled_out):
     assert from_preset.env.collision_margin == 0.005 and from_preset.env.n_obstacles == 6
 
 
-# BCDDPG's recipe adds the kept actor's choice of the planned test that claimed T1
-# (results/recipes/prereg_t1_evalonprotocol.md) to the fresh-seed test's preset
-@pytest.mark.parametrize("algo, preset, choice", [
-    ("bcddpg", "m6_margin_rule", ["experiment.eval_on=protocol", "experiment.eval_episodes=240"]),
-    ("ddpg", "m6_averaged_margin_rule", [])])
-def test_the_main_job_trains_the_fresh_seed_test_s_recipe(algo, preset, choice):
+# both recipes add the kept actor's choice of the planned tests of T1 and T2
+# (results/recipes/prereg_t1_evalonprotocol.md, prereg_t2_evalonprotocol.md) to the fresh-seed
+# test's presets
+@pytest.mark.parametrize("algo, preset", [("bcddpg", "m6_margin_rule"),
+                                          ("ddpg", "m6_averaged_margin_rule")])
+def test_the_main_job_trains_the_fresh_seed_test_s_recipe(algo, preset):
+    choice = ["experiment.eval_on=protocol", "experiment.eval_episodes=240"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         def composed(*overrides):
             return train_config_from_hydra(compose("config", overrides=[f"algo={algo}",
@@ -133,7 +134,7 @@ def test_the_main_job_trains_the_fresh_seed_test_s_recipe(algo, preset, choice):
     assert main == tested
     assert (quick.algo, quick.env) == (main.algo, main.env)
     assert quick.experiment.restart_without_onset_frames == 610000  # past quick's 40k frames
-    assert quick.experiment.eval_on == main.experiment.eval_on
+    assert (quick.experiment.eval_on, quick.experiment.eval_episodes) == ("protocol", 50)
     assert r200.experiment == dataclasses.replace(
         main.experiment, restart_without_onset_frames=None, eval_on="training", eval_episodes=100)
     assert (r200.env.collision_margin, r200.algo["policy_average_tau"]) == (0.0, 0.0)
