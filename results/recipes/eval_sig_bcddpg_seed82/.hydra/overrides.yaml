@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_sig_seed82=results/recipes/bcddpg_main_sig_seed82_best.pt']
+- save_trajectories=false

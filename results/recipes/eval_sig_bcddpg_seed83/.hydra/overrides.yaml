@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_sig_seed83=results/recipes/bcddpg_main_sig_seed83_best.pt']
+- save_trajectories=false

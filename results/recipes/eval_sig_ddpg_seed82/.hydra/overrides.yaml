@@ -1,0 +1,2 @@
+- policies=['ddpg_main_sig_seed82=results/recipes/ddpg_main_sig_seed82_best.pt']
+- save_trajectories=false

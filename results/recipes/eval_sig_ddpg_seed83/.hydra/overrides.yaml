@@ -1,0 +1,2 @@
+- policies=['ddpg_main_sig_seed83=results/recipes/ddpg_main_sig_seed83_best.pt']
+- save_trajectories=false
