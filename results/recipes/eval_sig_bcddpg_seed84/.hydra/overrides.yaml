@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_sig_seed84=results/recipes/bcddpg_main_sig_seed84_best.pt']
+- save_trajectories=false

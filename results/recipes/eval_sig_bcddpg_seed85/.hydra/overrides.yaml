@@ -1,0 +1,2 @@
+- policies=['bcddpg_main_sig_seed85=results/recipes/bcddpg_main_sig_seed85_best.pt']
+- save_trajectories=false

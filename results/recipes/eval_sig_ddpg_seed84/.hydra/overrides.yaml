@@ -1,0 +1,2 @@
+- policies=['ddpg_main_sig_seed84=results/recipes/ddpg_main_sig_seed84_best.pt']
+- save_trajectories=false

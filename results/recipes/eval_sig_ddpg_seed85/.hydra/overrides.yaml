@@ -1,0 +1,2 @@
+- policies=['ddpg_main_sig_seed85=results/recipes/ddpg_main_sig_seed85_best.pt']
+- save_trajectories=false
