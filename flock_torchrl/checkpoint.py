@@ -19,11 +19,13 @@ from torchrl.checkpoint import (Checkpoint, CheckpointRotation, GlobalRNGState,
                                 StateDictCheckpointAdapter)
 
 from flock_torchrl.config import TrainConfig, train_config_from_hydra
+from flock_torchrl.results import write_json_atomic
 
 if TYPE_CHECKING:
     from flock_torchrl.experiment import Experiment
 
 CHECKPOINT_DIR = "checkpoints"
+COUNTERS_FILE = "counters.json"  # the newest checkpoint's counters, readable without torch
 LOAD_KWARGS = {"weights_only": False}  # our own files: they hold tensordicts and optimizer state
 
 
@@ -101,6 +103,7 @@ class RunCheckpointer:
                                   metadata={"frames": exp.counters["frames"],
                                             "algo": exp.cfg.algo_name})
         save_policy(exp, exp.run_dir / "policy.pt")
+        write_json_atomic(exp.run_dir / COUNTERS_FILE, {**exp.counters, "checkpoint": path.name})
         return path
 
     def latest(self) -> Path | None:
