@@ -19,13 +19,11 @@ from torchrl.checkpoint import (Checkpoint, CheckpointRotation, GlobalRNGState,
                                 StateDictCheckpointAdapter)
 
 from flock_torchrl.config import TrainConfig, train_config_from_hydra
-from flock_torchrl.results import write_json_atomic
 
 if TYPE_CHECKING:
     from flock_torchrl.experiment import Experiment
 
 CHECKPOINT_DIR = "checkpoints"
-COUNTERS_FILE = "counters.json"  # the newest checkpoint's counters, readable without torch
 LOAD_KWARGS = {"weights_only": False}  # our own files: they hold tensordicts and optimizer state
 
 
@@ -103,7 +101,6 @@ class RunCheckpointer:
                                   metadata={"frames": exp.counters["frames"],
                                             "algo": exp.cfg.algo_name})
         save_policy(exp, exp.run_dir / "policy.pt")
-        write_json_atomic(exp.run_dir / COUNTERS_FILE, {**exp.counters, "checkpoint": path.name})
         return path
 
     def latest(self) -> Path | None:
@@ -137,11 +134,18 @@ def read_saved_config(path: str | Path) -> dict[str, Any]:
     return result.values["config"]
 
 
+def read_saved_counters(path: str | Path) -> dict[str, Any]:
+    """The counters a checkpoint was written with (frames, restarts, the kept evaluation's
+    frames and score, training seconds), without loading the rest."""
+    ck = Checkpoint(counters={})
+    return ck.load(find_checkpoint(path), components=["counters"],
+                   strict="ignore").values["counters"]
+
+
 def restore(experiment: "Experiment", path: str | Path) -> Path:
     """Load the checkpoint at `path` (or the newest of a run folder) into `experiment`."""
     checkpoint_path = find_checkpoint(path)
-    saved = Checkpoint(counters={}).load(checkpoint_path, components=["counters"],
-                                         strict="ignore").values["counters"]
+    saved = read_saved_counters(checkpoint_path)
     if saved.get("restarts", 0) != experiment.counters["restarts"]:
         # the networks and noise schedule of a later attempt are built for its own seed and frames
         experiment.start_attempt(saved["restarts"], saved["attempt_start_frames"])

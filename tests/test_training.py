@@ -15,8 +15,8 @@ from hydra import compose, initialize_config_dir
 
 from flock_torchrl import CONF_DIR
 from flock_torchrl.algorithms.ddpg import outside_spared
-from flock_torchrl.checkpoint import (COUNTERS_FILE, find_checkpoint, load_trained_policy,
-                                      read_algorithm_state, read_saved_config, restore)
+from flock_torchrl.checkpoint import (find_checkpoint, load_trained_policy, read_algorithm_state,
+                                      read_saved_config, read_saved_counters, restore)
 from flock_torchrl.config import (LOGGER_MODULES, TrainConfigError, resumed_config,
                                   train_config_from_hydra)
 from flock_torchrl.evaluate import EvalConfig, EvalConfigError, evaluate
@@ -487,12 +487,10 @@ def test_resume_after_a_restart_is_exact(tmp_path):
     expected, got = parameters(straight), parameters(second)
     for name in expected:
         assert torch.equal(expected[name], got[name]), name
-    # the run folder names its newest checkpoint's counters in plain JSON, as the resumed run's
-    saved = json.loads((tmp_path / "split" / COUNTERS_FILE).read_text())
-    assert saved.pop("checkpoint") == find_checkpoint(tmp_path / "split").name
+    # the newest checkpoint's counters read alone, as the resumed run's
+    saved = read_saved_counters(tmp_path / "split")
     assert saved == second.counters and saved["frames"] > 768
-    unsplit = json.loads((tmp_path / "straight" / COUNTERS_FILE).read_text())
-    del unsplit["checkpoint"]
+    unsplit = read_saved_counters(tmp_path / "straight")
     assert saved == {**unsplit, "train_seconds": saved["train_seconds"]}  # wall time differs
 
 
