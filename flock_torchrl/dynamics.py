@@ -256,6 +256,21 @@ def reward_terms(prev_pos: torch.Tensor, pos: torch.Tensor, target_pos: torch.Te
     }
 
 
+BEHAVIOURS = ("target", "neighbours", "obstacles")
+
+
+def behaviour_rewards(terms: dict[str, torch.Tensor], collisions: Collisions,
+                      weights: RewardWeights, active: torch.Tensor) -> torch.Tensor:
+    """The reward `[B, N, 3]` split by the behaviour it judges, in `BEHAVIOURS` order: the target
+    (r1 approach, r4 step, r5 boundary: s_f holds the wall distances), the neighbours (r3 and the
+    UAV-collision part of r2) and the obstacles (the obstacle part of r2); the three sum to r."""
+    hit_obstacle = -weights.obstacle_collision * (collisions.with_obstacle & active).to(
+        terms["collision"].dtype)
+    return torch.stack((terms["approach"] + terms["step"] + terms["boundary"],
+                        terms["connectivity"] + terms["collision"] - hit_obstacle,
+                        hit_obstacle), dim=-1)
+
+
 def select_neighbours(task: TaskConfig, uav_distance: torch.Tensor,
                       flying: torch.Tensor) -> Neighbours:
     """The nearest flying UAVs, enough slots for both N_i (K) and the observation (K_obs)."""

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
@@ -20,12 +21,16 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, EnvInfo,
                                              TrainingHyperparameters, flatten_active_agents,
                                              scale_reward)
+from flock_torchrl.dynamics import BEHAVIOURS
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
-from flock_torchrl.models.bcddpg import OBSTACLE_ENCODERS
+from flock_torchrl.models.bcddpg import ACTION, OBSTACLE_ENCODERS, STATE_ACTION_VALUE
 from flock_torchrl.models.mlp import activation_class, recorded_proposals
 
 ACTOR_KINDS = ("bcddpg", "mlp")
 OBS_KEYS = ["obs_target", "obs_neighbours", "obs_obstacles", "observation"]
+BEHAVIOUR_REWARD = ("agents", "behaviour_reward")
+# BCDDPG's sub-actor proposals, in dyn.BEHAVIOURS order
+PROPOSALS = (("agents", "a_target"), ("agents", "a_neighbours"), ("agents", "a_obstacles"))
 
 
 def outside_spared(pre: torch.Tensor, free: float, slow_free: float | None = None) -> torch.Tensor:
@@ -54,6 +59,7 @@ class DDPGConfig:
     action_penalty_slow_free: float | None = None  # ... on the slow side of the speed action
     proposal_penalty: float = 0.0  # weight of the same penalty on BCDDPG's sub-actor proposals
     policy_average_tau: float = 0.0  # > 0: deploy an exponential average of the actor's weights
+    behaviour_critic_weight: float = 0.0  # > 0: each sub-actor's proposal climbs its behaviour's Q
 
     def __post_init__(self):
         if isinstance(self.network, dict):
@@ -85,6 +91,16 @@ class DDPGConfig:
                 f"algo.proposal_penalty={self.proposal_penalty} needs squashed sub-actor "
                 f"proposals (algo.actor=bcddpg, algo.network.sub_actor_squash=true); this "
                 f"actor is {self.actor!r} with sub_actor_squash={self.network.sub_actor_squash}")
+        if self.behaviour_critic_weight < 0:
+            raise AlgorithmConfigError(
+                f"algo.behaviour_critic_weight={self.behaviour_critic_weight} must be >= 0")
+        if self.behaviour_critic_weight > 0 and (self.actor != "bcddpg"
+                                                 or not self.network.sub_actor_squash):
+            raise AlgorithmConfigError(
+                f"algo.behaviour_critic_weight={self.behaviour_critic_weight} needs sub-actors "
+                f"whose proposals are actions (algo.actor=bcddpg, "
+                f"algo.network.sub_actor_squash=true); this actor is {self.actor!r} with "
+                f"sub_actor_squash={self.network.sub_actor_squash}")
         if not 0 <= self.policy_average_tau <= 1:
             raise AlgorithmConfigError(
                 f"algo.policy_average_tau={self.policy_average_tau} must be in [0, 1]")
@@ -152,6 +168,15 @@ class DDPG(Algorithm):
         self._average_actor = None
         if config.policy_average_tau > 0:
             self._average_actor = copy.deepcopy(actor).requires_grad_(False)
+        self._behaviour = None
+        if config.behaviour_critic_weight > 0:
+            if not native:
+                raise AlgorithmConfigError(
+                    f"algo.behaviour_critic_weight={config.behaviour_critic_weight} needs the "
+                    f"flocking env's behaviour rewards; env.kind is {env_info.kind!r}")
+            self._behaviour = BehaviourCritic(
+                make_critic(sizes, net, task, self.action_dim, outputs=len(BEHAVIOURS)).to(device),
+                hparams)
         self._exploration = TensorDictSequential(actor, self.noise)
         self._observation_keys = (OBS_KEYS + (["neighbour_history"] if config.actor == "bcddpg"
                                               else [])) if native else ["observation"]
@@ -185,33 +210,78 @@ class DDPG(Algorithm):
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         keys = self._observation_keys
+        rewards = ["reward"] + (["behaviour_reward"] if self._behaviour is not None else [])
         flat = flatten_active_agents(batch, keys + ["action"],
-                                     keys + ["reward", "done", "terminated"])
+                                     keys + rewards + ["done", "terminated"])
+        if self._behaviour is not None:
+            key = ("next", *BEHAVIOUR_REWARD)
+            flat.set(key, flat.get(key) * self.config.reward_scale)
         return scale_reward(flat, self.config.reward_scale)
 
     def update(self, sample: TensorDictBase) -> dict[str, torch.Tensor]:
         losses = self.loss(sample)
         total = losses["loss_actor"] + losses["loss_value"]
-        penalty, penalty_stats = self._action_penalty(sample)
-        if penalty is not None:
-            total = total + penalty
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        # the actor loss reads the critic through detached parameters: both backward passes
-        # must run before either optimizer changes parameters in place
-        total.backward()
-        for optimizer in (self.actor_optimizer, self.critic_optimizer):
-            self._clip(optimizer)
-            optimizer.step()
-        self.target_updater.step()
-        self._update_average()
         out = {"loss_actor": losses["loss_actor"].detach(),
                "loss_value": losses["loss_value"].detach(),
                "q_value": losses["pred_value"].mean().detach()}
-        out.update(penalty_stats)
+        extra, extra_stats = self._actor_extras(sample)
+        if extra is not None:
+            total = total + extra
+        out.update(extra_stats)
+        optimizers = [self.actor_optimizer, self.critic_optimizer] + self._behaviour_optimizers()
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
+        # the actor losses read the critics through detached parameters: every backward pass
+        # must run before any optimizer changes parameters in place
+        total.backward()
+        for optimizer in optimizers:
+            self._clip(optimizer)
+            optimizer.step()
+        self.target_updater.step()
+        self._update_targets_and_average()
         return out
 
-    def _action_penalty(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, dict]:
+    def _actor_extras(self, sample: TensorDictBase) -> tuple[torch.Tensor | None, dict]:
+        """What the actor's loss gets beside -Q: the action and proposal penalties and the
+        behaviour critic's losses (None when all are off), from one more pass of the online
+        actor over the sample, and their figures to log."""
+        cfg = self.config
+        if not (cfg.action_penalty or cfg.proposal_penalty or self._behaviour is not None):
+            return None, {}
+        inputs = sample.select(*self._actor.in_keys, strict=False)
+        with recorded_proposals(self._actor) as proposals:
+            actor_out = self._actor(inputs)
+            proposed = proposals()
+        total, stats = 0.0, {}
+        if cfg.action_penalty or cfg.proposal_penalty:
+            total, stats = self._action_penalty(actor_out, proposed)
+        if self._behaviour is not None:
+            value_loss, proposal_loss = self._behaviour.losses(
+                sample, self._next_target_action(sample), actor_out)
+            total = total + value_loss + cfg.behaviour_critic_weight * proposal_loss
+            stats.update(loss_behaviour_value=value_loss.detach(),
+                         loss_behaviour_proposals=proposal_loss.detach())
+        return total, stats
+
+    def _behaviour_optimizers(self) -> list[torch.optim.Optimizer]:
+        return [] if self._behaviour is None else [self._behaviour.optimizer]
+
+    def _update_targets_and_average(self) -> None:
+        """After an actor step: the behaviour critic's target and the averaged actor."""
+        if self._behaviour is not None:
+            self._behaviour.update_target()
+        self._update_average()
+
+    @torch.no_grad()
+    def _next_target_action(self, sample: TensorDictBase) -> torch.Tensor:
+        """The target actor's action at the next observations (what the TD targets bootstrap on)."""
+        actor = self.loss.actor_network
+        nxt = sample.get("next").select(*actor.in_keys, strict=False).clone()
+        with self.loss.target_actor_network_params.to_module(actor, preserve_module_state=False):
+            return actor(nxt).get(ACTION)
+
+    def _action_penalty(self, actor_out: TensorDictBase,
+                        proposals: list[torch.Tensor]) -> tuple[torch.Tensor, dict]:
         """`action_penalty` x mean(max(|p| - free, 0)^2) over the pre-tanh actions p, plus
         `proposal_penalty` x the same over the pre-tanh proposals of BCDDPG's sub-actors
         (None when both weights are 0), and the mean squares of p (and of the proposals) to
@@ -221,16 +291,11 @@ class DDPG(Algorithm):
         the middle of their range (speed towards v_max / 2). `action_penalty_slow_free` sets
         the spared range's slow end for the speed action (action 0 of the heading mode): the
         speed pre-activation is spared in [-slow_free, free], so a smaller slow_free makes
-        holding the UAV still cost what flying at full speed does not."""
+        holding the UAV still cost what flying at full speed does not. `actor_out`: the online
+        actor's pass over the sample; `proposals`: the pre-tanh proposals of that pass."""
         cfg = self.config
-        if cfg.action_penalty == 0 and cfg.proposal_penalty == 0:
-            return None, {}
-        inputs = sample.select(*self._actor.in_keys, strict=False)
-        with recorded_proposals(self._actor) as proposals:
-            pre = self._actor(inputs).get(("agents", "action_preactivation"))
-            proposed = torch.cat([p.flatten() for p in proposals()]) if cfg.proposal_penalty \
-                else None
-
+        pre = actor_out.get(("agents", "action_preactivation"))
+        proposed = torch.cat([p.flatten() for p in proposals]) if cfg.proposal_penalty else None
         total = cfg.action_penalty * outside_spared(pre, cfg.action_penalty_free,
                                                     cfg.action_penalty_slow_free)
         stats = {"action_preactivation_sq": pre.detach().pow(2).mean()}
@@ -260,11 +325,17 @@ class DDPG(Algorithm):
                  "critic_optimizer": self.critic_optimizer.state_dict()}
         if self._average_actor is not None:
             state["average_actor"] = self._average_actor.state_dict()
+        if self._behaviour is not None:
+            state["behaviour_critic"] = self._behaviour.state_dict()
         return state
 
     def init_from_state(self, state: dict[str, Any]) -> None:
-        """... and this run's exploration noise schedule."""
-        super().init_from_state({**state, "noise": self.noise.state_dict()})
+        """... and this run's exploration noise schedule; a behaviour critic the other run had
+        and this one has not is dropped."""
+        state = {**state, "noise": self.noise.state_dict()}
+        if self._behaviour is None:
+            state.pop("behaviour_critic", None)
+        super().init_from_state(state)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
@@ -275,3 +346,54 @@ class DDPG(Algorithm):
             # a run that did not average (init_from) starts the average at its actor
             self._average_actor.load_state_dict(state.get("average_actor",
                                                           self._actor.state_dict()))
+        if self._behaviour is not None and "behaviour_critic" in state:
+            # a run without one (init_from) leaves this run's new behaviour critic as it is
+            self._behaviour.load_state_dict(state["behaviour_critic"])
+
+
+class BehaviourCritic:
+    """Q_b(s_i, a_i) with one head per behaviour of `dyn.BEHAVIOURS`, each the return of its part
+    of the reward (`dyn.behaviour_rewards`) under the actor, learnt by TD(0) against a soft-updated
+    target copy. Each BCDDPG sub-actor's proposal a_k climbs its own head, Q_b[k](s_i, a_k): the
+    target sub-actor proposes the action best for reaching the target, and so on, while the
+    coupler still maximizes the full Q."""
+
+    def __init__(self, critic, hparams: TrainingHyperparameters):
+        self.critic = critic
+        self.target = copy.deepcopy(critic).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(critic.parameters(), lr=hparams.critic_lr)
+        self.gamma, self.tau = hparams.gamma, hparams.tau
+        self._state_keys = [key for key in critic.in_keys if key != ACTION]
+
+    def losses(self, sample: TensorDictBase, next_action: torch.Tensor,
+               actor_out: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The TD(0) loss of the three heads, and the proposals' loss -mean_k Q_b[k](s, a_k)
+        with the critic's weights held (its gradient reaches the sub-actors only)."""
+        with torch.no_grad():
+            nxt = sample.get("next").select(*self._state_keys).set(ACTION, next_action)
+            q_next = self.target(nxt).get(STATE_ACTION_VALUE)
+            alive = (~sample.get(("next", "agents", "terminated"))).to(q_next.dtype)
+            target = sample.get(("next", *BEHAVIOUR_REWARD)) + self.gamma * alive * q_next
+        pred = self.critic(sample.select(*self._state_keys, ACTION)).get(STATE_ACTION_VALUE)
+        value_loss = F.mse_loss(pred, target)
+        state = sample.select(*self._state_keys)
+        proposed = torch.stack([state.clone(False).set(ACTION, actor_out.get(key))
+                                for key in PROPOSALS])
+        with TensorDict.from_module(self.critic).detach().to_module(self.critic):
+            q = self.critic(proposed).get(STATE_ACTION_VALUE)  # [behaviour k, sample, head]
+        own_head = torch.diagonal(q, dim1=0, dim2=-1)  # [sample, k]: Q_b[k](s, a_k)
+        return value_loss, -own_head.mean()
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        for target, online in zip(self.target.parameters(), self.critic.parameters()):
+            target.lerp_(online, self.tau)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"critic": self.critic.state_dict(), "target": self.target.state_dict(),
+                "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.critic.load_state_dict(state["critic"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])

@@ -65,20 +65,22 @@ class TD3(DDPG):
             loss_actor, _ = self.loss.actor_loss(sample)
             total = total + loss_actor
             out["loss_actor"] = loss_actor.detach()
-            penalty, penalty_stats = self._action_penalty(sample)
-            if penalty is not None:
-                total = total + penalty
-                out.update(penalty_stats)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        self.critic_optimizer.zero_grad(set_to_none=True)
+            extra, extra_stats = self._actor_extras(sample)
+            if extra is not None:
+                total = total + extra
+            out.update(extra_stats)
+        actor_side = [self.actor_optimizer] + self._behaviour_optimizers()
+        for optimizer in [self.critic_optimizer] + actor_side:
+            optimizer.zero_grad(set_to_none=True)
         total.backward()
         self._clip(self.critic_optimizer)
         self.critic_optimizer.step()
-        if update_actor:
-            self._clip(self.actor_optimizer)
-            self.actor_optimizer.step()
+        if update_actor:  # the behaviour critic learns at the actor's pace
+            for optimizer in actor_side:
+                self._clip(optimizer)
+                optimizer.step()
             self.target_updater.step()
-            self._update_average()
+            self._update_targets_and_average()
         return out
 
     def state_dict(self) -> dict[str, Any]:

@@ -90,6 +90,9 @@ class FlockingEnv(EnvBase):
         agent_obs["status"] = Categorical(3, shape=(b, n), dtype=torch.long, device=self.device)
         agent_obs["has_collided"] = Categorical(2, shape=(b, n), dtype=torch.bool,
                                                 device=self.device)
+        # the last step's reward split by behaviour (dyn.behaviour_rewards); zero after a reset
+        agent_obs["behaviour_reward"] = Unbounded(shape=(b, n, len(dyn.BEHAVIOURS)),
+                                                  device=self.device)
         layout = {
             "target_pos": Unbounded(shape=(b, 2), device=self.device),
             "obstacle_pos": Unbounded(shape=(b, m, 2), device=self.device),
@@ -272,7 +275,8 @@ class FlockingEnv(EnvBase):
         selected = self._select_neighbours(uav_distance)
         terms = dyn.step_reward_terms(task, prev_pos, pos, self.target_pos, collisions, selected,
                                       active)
-        out = self._observe(uav_distance, surface, selected)
+        out = self._observe(uav_distance, surface, selected,
+                            dyn.behaviour_rewards(terms, collisions, task.rewards, active))
         out.set(("agents", "reward"), sum(terms.values()).unsqueeze(-1))
         return out
 
@@ -289,7 +293,8 @@ class FlockingEnv(EnvBase):
 
     def _observe(self, uav_distance: torch.Tensor | None = None,
                  surface: torch.Tensor | None = None,
-                 selected: dyn.Neighbours | None = None) -> TensorDict:
+                 selected: dyn.Neighbours | None = None,
+                 behaviour_reward: torch.Tensor | None = None) -> TensorDict:
         task = self.task
         if uav_distance is None:
             uav_distance = dyn.pairwise_distance(self.pos)
@@ -307,6 +312,8 @@ class FlockingEnv(EnvBase):
         agents = TensorDict(
             {**blocks, "pos": self.pos, "vel": self.vel, "heading": self.heading,
              "status": self.status, "has_collided": self.has_collided,
+             "behaviour_reward": (self.pos.new_zeros((b, n, len(dyn.BEHAVIOURS)))
+                                  if behaviour_reward is None else behaviour_reward),
              "terminated": agent_terminated,
              "done": agent_terminated | truncated.unsqueeze(-1).expand(b, n, 1)},
             batch_size=(b, n), device=self.device)

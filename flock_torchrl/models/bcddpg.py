@@ -175,13 +175,14 @@ def make_mlp_actor(sizes: dict[str, int], net: NetworkConfig, task: TaskConfig |
 
 
 def make_critic(sizes: dict[str, int], net: NetworkConfig, task: TaskConfig | None = None,
-                action_dim: int = 2) -> TensorDictModule:
-    """Q(s_i, a_i): an MLP on the UAV's own observation and action."""
+                action_dim: int = 2, outputs: int = 1) -> TensorDictModule:
+    """Q(s_i, a_i): an MLP on the UAV's own observation and action (`outputs` values, one per
+    part of the reward it estimates)."""
     scale = _scales(task, sizes)["observation"]
     if scale is not None:
         scale = torch.cat((scale, torch.ones(action_dim)))
     keys = _input_keys(net, ["observation"])
-    q = TensorDictModule(ConcatMLP(sizes["observation"] + action_dim, 1, net.critic_widths,
+    q = TensorDictModule(ConcatMLP(sizes["observation"] + action_dim, outputs, net.critic_widths,
                                    net.activation, input_scale=scale,
                                    final_init=net.final_layer_init),
                          in_keys=[keys["observation"], ACTION], out_keys=[STATE_ACTION_VALUE])
