@@ -12,13 +12,14 @@ from torchrl.modules import AdditiveGaussianModule
 
 from flock_torchrl import CONF_DIR
 from flock_torchrl.algorithms import Algorithm, flatten_active_agents
-from flock_torchrl.checkpoint import load_trained_policy, restore
+from flock_torchrl.checkpoint import load_trained_policy, read_algorithm_state, restore
 from flock_torchrl.config import TrainConfigError, train_config_from_hydra
 from flock_torchrl.experiment import Experiment
 from flock_torchrl.models import NetworkConfig, make_critic, make_mlp_actor
 from flock_torchrl.models.central import CentralQ
 from flock_torchrl.envs import FlockingEnv, with_neighbour_history
 from flock_torchrl.rollout import fly_episodes, layouts_td
+from flock_torchrl.train import run
 
 ALGOS = [("td3", []), ("td3", ["algo.actor=mlp"]), ("maddpg", []), ("maddpg", ["algo.actor=mlp"]),
          ("ippo", []), ("ippo", ["algo.actor=mlp"]), ("mappo", [])]
@@ -135,6 +136,81 @@ def test_proposal_penalty_needs_squashed_sub_actors():
     for overrides in (["algo=ddpg"], ["algo.network.sub_actor_squash=false"]):
         with pytest.raises(TrainConfigError, match="proposal_penalty=0.01 needs squashed"):
             train_config("algo.proposal_penalty=0.01", *overrides)
+
+
+def test_behaviour_critic_drives_each_sub_actor_by_its_own_head_only(tmp_path):
+    experiment = Experiment(train_config("algo.behaviour_critic_weight=1.0"), tmp_path)
+    experiment.train(stop_after_frames=128)  # before warm-up ends: stored, not yet updated
+    algorithm, sample = experiment.algorithm, experiment.buffer.sample()
+    assert sample["next", "agents", "behaviour_reward"].shape == (64, 3)
+    behaviour, actor = algorithm._behaviour, algorithm._actor
+    actor_out = actor(sample.select(*actor.in_keys, strict=False))
+    _, proposal_loss = behaviour.losses(sample, algorithm._next_target_action(sample), actor_out)
+    modules = {key[-1]: m for m in actor.modules()
+               for key in getattr(m, "out_keys", []) if key[-1].startswith("a_")}
+    target_params = list(modules["a_target"].parameters())
+    got = torch.autograd.grad(proposal_loss, target_params, retain_graph=True)
+    # the target sub-actor's gradient is that of its own head alone, -Q_b[0](s, a_f) / 3
+    state = sample.select(*behaviour._state_keys).set(("agents", "action"),
+                                                      actor_out["agents", "a_target"])
+    own = -behaviour.critic(state)["agents", "state_action_value"][:, 0].mean() / 3
+    expected = torch.autograd.grad(own, target_params)
+    for g, e in zip(got, expected):
+        assert torch.allclose(g, e, atol=1e-6)
+    assert any(g.abs().sum() > 0 for g in got)
+    # neither the critic's weights nor the coupler are moved by the proposals' loss
+    coupler = [m for m in actor.modules()
+               if getattr(m, "out_keys", None) == [("agents", "action_preactivation")]][0]
+    untouched = list(behaviour.critic.parameters()) + list(coupler.parameters())
+    grads = torch.autograd.grad(proposal_loss, untouched, allow_unused=True)
+    assert all(g is None or not g.any() for g in grads)
+
+
+def test_behaviour_critic_bootstraps_only_transitions_that_did_not_terminate(tmp_path):
+    experiment = Experiment(train_config("algo.behaviour_critic_weight=1.0"), tmp_path)
+    experiment.train(stop_after_frames=128)
+    algorithm = experiment.algorithm
+    sample = experiment.buffer.sample()
+    sample["next", "agents", "terminated"][::2] = True
+    sample["next", "agents", "terminated"][1::2] = False
+    behaviour, actor = algorithm._behaviour, algorithm._actor
+    next_action = algorithm._next_target_action(sample)
+    actor_out = actor(sample.select(*actor.in_keys, strict=False))
+    value_loss, _ = behaviour.losses(sample, next_action, actor_out)
+    reward = sample["next", "agents", "behaviour_reward"]
+    nxt = sample["next"].select(*behaviour._state_keys).set(("agents", "action"), next_action)
+    q_next = behaviour.target(nxt)["agents", "state_action_value"].detach()
+    target = reward + 0.9 * q_next * torch.tensor([0.0, 1.0]).repeat(32).unsqueeze(-1)
+    pred = behaviour.critic(sample.select(*behaviour._state_keys, ("agents", "action")))
+    assert value_loss.item() == pytest.approx(
+        torch.nn.functional.mse_loss(pred["agents", "state_action_value"], target).item(),
+        rel=1e-5)
+
+
+def test_init_from_across_runs_with_and_without_a_behaviour_critic(tmp_path):
+    with_critic = ["algo.behaviour_critic_weight=1.0"]
+    short = ["experiment.total_frames=384", "experiment.critic_lr=0.0003"]
+    run(train_config("experiment.stop_after_frames=512", *with_critic), tmp_path / "with")
+    assert run(train_config(f"init_from={tmp_path / 'with'}", *short),
+               tmp_path / "without")["frames"] == 384  # the behaviour critic is left out
+    assert "behaviour_critic" not in read_algorithm_state(tmp_path / "without")[1]
+    run(train_config(f"init_from={tmp_path / 'without'}", *with_critic, *short),
+        tmp_path / "new")  # a new behaviour critic beside the trained networks
+    run(train_config(f"init_from={tmp_path / 'with'}", *with_critic, *short), tmp_path / "again")
+    _, state = read_algorithm_state(tmp_path / "again")
+    # the trained behaviour critic, with this run's learning rate
+    assert [g["lr"] for g in state["behaviour_critic"]["optimizer"]["param_groups"]] == [0.0003]
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["algo.behaviour_critic_weight=-1"], "behaviour_critic_weight=-1 must be >= 0"),
+    (["algo=ddpg", "algo.behaviour_critic_weight=1"], "needs sub-actors"),
+    (["algo.network.sub_actor_squash=false", "algo.proposal_penalty=0",
+      "algo.behaviour_critic_weight=1"], "needs sub-actors"),
+])
+def test_behaviour_critic_settings_are_checked(overrides, message):
+    with pytest.raises(TrainConfigError, match=message):
+        train_config(*overrides)
 
 
 # ---------------------------------------------------------------- the centralized critic

@@ -281,6 +281,39 @@ def test_reward_terms_sum_for_a_scene():
     assert terms["step"].tolist() == [[-1.0, -1.0]]
 
 
+def test_behaviour_rewards_split_the_reward_by_what_each_part_judges():
+    weights = TaskConfig().rewards
+    prev = torch.tensor([[[0.0, 0.0], [0.03, 0.0], [0.5, 0.0]]])
+    pos = torch.tensor([[[0.01, 0.0], [0.04, 0.0], [0.95, 0.0]]])
+    # UAV 0 connected, UAV 1 hits a UAV and an obstacle, UAV 2 inside the wall margin
+    collisions = dyn.Collisions(torch.tensor([[False, True, False]]),
+                                torch.tensor([[False, True, False]]))
+    active = torch.tensor([[True, True, True]])
+    terms = dyn.reward_terms(prev, pos, torch.tensor([[1.0, 0.0]]), collisions,
+                             torch.tensor([[True, False, False]]), active, weights, 1.0)
+    split = dyn.behaviour_rewards(terms, collisions, weights, active)
+    assert dyn.BEHAVIOURS == ("target", "neighbours", "obstacles")
+    assert torch.allclose(split.sum(-1), sum(terms.values()))
+    approach = terms["approach"][0]
+    assert torch.allclose(split[0, :, 0], approach - 1 + torch.tensor([0.0, 0.0, -0.5]),
+                          atol=1e-4)  # r1 + r4 + r5: 10 x (0.05 - 0.1) at UAV 2
+    assert split[0, :, 1].tolist() == [1.0, -50.0, 0.0]  # r3, UAV collision
+    assert split[0, :, 2].tolist() == [0.0, -50.0, 0.0]  # obstacle collision
+
+
+def test_the_env_reports_the_step_reward_split_by_behaviour(make_scene):
+    env, td = make_scene([[[0.0, 0.0]]], FAR_TARGET, obstacle_pos=[[[0.13, 0.0]]],
+                         obstacle_radius=[[0.1]])
+    assert td["agents", "behaviour_reward"].abs().sum() == 0  # nothing earned at a reset
+    out = step(env, td, [1.0, 0.0])  # hits the obstacle, as in the test above
+    split = out["agents", "behaviour_reward"][0, 0]
+    assert split.tolist() == pytest.approx([100 * 0.015 - 1, 0.0, -50.0], abs=1e-3)
+    assert split.sum().item() == pytest.approx(out["agents", "reward"].item(), abs=1e-5)
+    rollout = FlockingEnv(num_envs=4, seed=3).rollout(60, break_when_any_done=False)
+    assert torch.allclose(rollout["next", "agents", "behaviour_reward"].sum(-1, keepdim=True),
+                          rollout["next", "agents", "reward"], atol=1e-4)
+
+
 # ---------------------------------------------------------------- episode end and resets
 def test_truncation_at_the_step_limit_marks_every_uav_done(make_scene):
     env, td = make_scene([[[0.0, 0.0], [0.0, 0.038]]], FAR_TARGET, max_steps=3)

@@ -368,8 +368,10 @@ def test_averaged_policy_is_an_exponential_average_of_the_actor(tmp_path):
 
 @pytest.mark.parametrize("schedule", [[], ["experiment.lr_end_fraction=0.1"],
                                       ["algo.policy_average_tau=0.05"],
-                                      ["env.neighbour_history=tracks"]],
-                         ids=["constant_lr", "falling_lr", "averaged_policy", "tracks"])
+                                      ["env.neighbour_history=tracks"],
+                                      ["algo.behaviour_critic_weight=1.0"]],
+                         ids=["constant_lr", "falling_lr", "averaged_policy", "tracks",
+                              "behaviour_critic"])
 def test_resume_is_exact(schedule, tmp_path):
     straight = Experiment(train_config(*schedule), tmp_path / "straight")
     straight.train()
@@ -385,6 +387,11 @@ def test_resume_is_exact(schedule, tmp_path):
         assert torch.equal(expected[name], got[name]), name
     for name, value in straight.algorithm.policy.state_dict().items():
         assert torch.equal(value, second.algorithm.policy.state_dict()[name]), name
+    if straight.algorithm._behaviour is not None:
+        behaviour = (straight.algorithm._behaviour, second.algorithm._behaviour)
+        for a, b in zip(*(list(x.critic.parameters()) + list(x.target.parameters())
+                          for x in behaviour)):
+            assert torch.equal(a, b)
     # the last batch (frame 1024 of 1024) trained at lr_end_fraction of the configured rates
     end = 0.1 if "experiment.lr_end_fraction=0.1" in schedule else 1.0
     for run_ in (straight, second):

@@ -20,7 +20,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, EnvInfo,
                                              TrainingHyperparameters, flatten_active_agents,
-                                             scale_reward)
+                                             scale_reward, with_own_settings)
 from flock_torchrl.dynamics import BEHAVIOURS
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
 from flock_torchrl.models.bcddpg import ACTION, OBSTACLE_ENCODERS, STATE_ACTION_VALUE
@@ -333,8 +333,11 @@ class DDPG(Algorithm):
         """... and this run's exploration noise schedule; a behaviour critic the other run had
         and this one has not is dropped."""
         state = {**state, "noise": self.noise.state_dict()}
-        if self._behaviour is None:
-            state.pop("behaviour_critic", None)
+        saved = state.pop("behaviour_critic", None)
+        if self._behaviour is not None and saved is not None:
+            own = self._behaviour.optimizer.state_dict()
+            state["behaviour_critic"] = {**saved, "optimizer": with_own_settings(
+                saved["optimizer"], own)}
         super().init_from_state(state)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
