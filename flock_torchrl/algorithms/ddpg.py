@@ -283,10 +283,10 @@ class DDPG(Algorithm):
     def _action_penalty(self, actor_out: TensorDictBase,
                         proposals: list[torch.Tensor]) -> tuple[torch.Tensor, dict]:
         """`action_penalty` x mean(max(|p| - free, 0)^2) over the pre-tanh actions p, plus
-        `proposal_penalty` x the same over the pre-tanh proposals of BCDDPG's sub-actors
-        (None when both weights are 0), and the mean squares of p (and of the proposals) to
-        log. The penalty keeps the actor off tanh's flat tails, where the gradient vanishes (a
-        sub-actor whose proposal sits there is a constant the coupler cannot move); with
+        `proposal_penalty` x the same over the pre-tanh proposals of BCDDPG's sub-actors,
+        and the mean squares of p (and of the proposals) to log. The penalty keeps the actor
+        off tanh's flat tails, where the gradient vanishes (a sub-actor whose proposal sits
+        there is a constant the coupler cannot move); with
         `action_penalty_free` > 0 it spares |p| <= free, so it does not pull actions towards
         the middle of their range (speed towards v_max / 2). `action_penalty_slow_free` sets
         the spared range's slow end for the speed action (action 0 of the heading mode): the
