@@ -1,0 +1,2 @@
+- policies=['bcddpg_bc_seed82=results/recipes/bcddpg_bc_seed82_best.pt']
+- save_trajectories=false
