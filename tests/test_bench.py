@@ -113,6 +113,28 @@ def test_bench_algos_rejects_an_unknown_algorithm():
         bench.run(["algos", "--algos", "bcddpg,sac"])
 
 
+def test_bench_train_times_a_variant_beside_the_algorithms(tmp_path, capsys):
+    path = tmp_path / "variant.json"
+    bench.run([*TINY_TRAIN, "--variant", "bcddpg_bc", "algo.behaviour_critic_weight=1.0",
+               "--json", str(path)])
+    result = json.loads(path.read_text())
+    fig = result["figures"]
+    assert fig["bcddpg_bc"]["updates_per_s"] > 0
+    assert fig["bcddpg_bc"]["relative_to_ddpg"]["updates_per_s"] > 0
+    assert result["config"]["bcddpg_bc"]["algo"]["behaviour_critic_weight"] == 1.0
+    assert result["config"]["bcddpg"]["algo"]["behaviour_critic_weight"] == 0.0
+    # the breakdown re-enacts the update without a behaviour critic: not given for the variant
+    assert set(result["breakdown"]) == {"bcddpg", "ddpg"}
+    assert "bcddpg_bc" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("variant", [["bcddpg", "algo.behaviour_critic_weight=1.0"], ["alone"]])
+def test_bench_train_rejects_a_variant_without_its_own_label_or_overrides(variant, capsys):
+    with pytest.raises(SystemExit):
+        bench.run(["train", "--variant", *variant])
+    assert "--variant" in capsys.readouterr().err
+
+
 def test_bench_collect_compares_one_and_two_collector_processes(tmp_path, capsys):
     path = tmp_path / "collect.json"
     bench.run(["collect", "--batch-sizes", "4", "--workers", "2", "--steps", "2", "--repeats",

@@ -45,7 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
 def run(argv: list[str] | None = None) -> dict:
     """Parse `argv` (default: sys.argv[1:]), run the subcommand and return its figures."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        getattr(args, "check", lambda _: None)(args)  # what argparse alone cannot check
+    except ValueError as error:
+        parser.error(str(error))
     args.argv = argv[1:]
     return args.func(args)
 

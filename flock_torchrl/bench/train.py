@@ -42,16 +42,17 @@ TARGET_RATIO = 0.4  # project target: BCDDPG update >= 0.4x the speed of the DDP
 
 
 # ---------------------------------------------------------------------------- building
-def compose_config(algo: str, args):
-    """The `TrainConfig` of `flock-train algo=<algo>` with the benchmark's overrides."""
+def compose_config(algo: str | None, args, extra: tuple[str, ...] = ()):
+    """The `TrainConfig` of `flock-train algo=<algo>` with the benchmark's overrides, then
+    `extra` (a `--variant`'s; `algo` None: the algo is conf's default unless `extra` names one)."""
     from hydra import compose, initialize_config_dir
 
     from flock_torchrl import CONF_DIR
     from flock_torchrl.config import train_config_from_hydra
 
-    overrides = [f"algo={algo}", f"threads={args.threads}", f"seed={args.seed}",
-                 f"env.num_envs={args.num_envs}", f"experiment.batch_size={args.batch_size}",
-                 *args.override]
+    overrides = ([f"algo={algo}"] if algo else []) + [
+        f"threads={args.threads}", f"seed={args.seed}", f"env.num_envs={args.num_envs}",
+        f"experiment.batch_size={args.batch_size}", *args.override, *extra]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         raw = compose("config", overrides=overrides)
     b = args.num_envs
@@ -63,11 +64,12 @@ def compose_config(algo: str, args):
 class Subject:
     """One algorithm's Experiment and the state its timers hand on to each other."""
 
-    def __init__(self, name: str, args, root: Path):
+    def __init__(self, name: str, args, root: Path, variant: tuple[str, ...] | None = None):
         from flock_torchrl.experiment import Experiment
 
         self.name, self.args = name, args
-        self.cfg = compose_config(name, args)
+        self.cfg = (compose_config(name, args) if variant is None
+                    else compose_config(None, args, variant))
         self.experiment = Experiment(self.cfg, root / name)
         torch.set_num_threads(args.threads)
         self.algorithm, self.buffer = self.experiment.algorithm, self.experiment.buffer
@@ -250,7 +252,7 @@ def figures(subjects: dict[str, Subject], times: dict, args) -> dict:
 
 def print_figures(fig: dict, args, out=None) -> None:
     out = out or sys.stdout
-    algos = args.algos
+    algos = subject_names(args)
     ratio = fig.get("ratio_bcddpg_over_ddpg")
     peer = PEER if PEER in algos else None
 
@@ -322,6 +324,8 @@ def run_train(args) -> dict:
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="flock-bench-train-") as root:
         subjects = {name: Subject(name, args, Path(root)) for name in args.algos}
+        subjects.update({label: Subject(label, args, Path(root), tuple(overrides))
+                         for label, *overrides in args.variant})
         try:
             result = _measure(subjects, args, head)
         finally:
@@ -372,12 +376,30 @@ def _measure(subjects: dict[str, Subject], args, head: dict) -> dict:
         from flock_torchrl.algorithms.ddpg import DDPG
 
         for name, s in subjects.items():
-            if type(s.algorithm).update is not DDPG.update:
-                continue  # the breakdown re-enacts DDPG.update step by step
+            if (type(s.algorithm).update is not DDPG.update
+                    or getattr(s.algorithm, "_behaviour", None) is not None):
+                continue  # the breakdown re-enacts DDPG.update step by step, as configured
+                # without a behaviour critic
             br = update_breakdown(s, args.breakdown_updates, args.profile_top)
             result["breakdown"][name] = br
             print_breakdown(name, br)
     return result
+
+
+def subject_names(args) -> list[str]:
+    """The algorithms, then the `--variant` labels, in the order they are reported."""
+    return list(args.algos) + [label for label, *_ in args.variant]
+
+
+def _check_variants(args) -> None:
+    """A `--variant` needs a label of its own and at least one override (ValueError)."""
+    seen = set(args.algos)
+    for label, *overrides in args.variant:
+        if not overrides or label in seen or not label.replace("_", "").isalnum():
+            raise ValueError(
+                f"--variant {label!r} {' '.join(overrides)}: needs a label of letters, digits "
+                f"and _ that no algorithm or other variant has, then at least one override")
+        seen.add(label)
 
 
 def _algo_list(text: str) -> list[str]:
@@ -435,6 +457,11 @@ def _add_arguments(p, algos: tuple[str, ...], breakdown_updates: int) -> None:
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="extra Hydra override for both algorithms, e.g. experiment=paper "
                         "(repeatable)")
+    p.add_argument("--variant", action="append", nargs="+", default=[],
+                   metavar=("LABEL", "KEY=VALUE"),
+                   help="one more subject, reported as LABEL: conf's default algo (bcddpg) "
+                        "unless an override names one, with these overrides after --override's, "
+                        "e.g. --variant bcddpg_bc algo.behaviour_critic_weight=1.0 (repeatable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="PATH", type=json_output, help="write all figures as JSON")
-    p.set_defaults(func=run_train)
+    p.set_defaults(func=run_train, check=_check_variants)
