@@ -1,0 +1,2 @@
+- policies=['bcddpg_bc_seed84=results/recipes/bcddpg_bc_seed84_best.pt']
+- save_trajectories=false

@@ -1,0 +1,2 @@
+- policies=['bcddpg_bc_seed85=results/recipes/bcddpg_bc_seed85_best.pt']
+- save_trajectories=false
