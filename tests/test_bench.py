@@ -123,6 +123,7 @@ def test_bench_train_times_a_variant_beside_the_algorithms(tmp_path, capsys):
     assert fig["bcddpg_bc"]["relative_to_ddpg"]["updates_per_s"] > 0
     assert result["config"]["bcddpg_bc"]["algo"]["behaviour_critic_weight"] == 1.0
     assert result["config"]["bcddpg"]["algo"]["behaviour_critic_weight"] == 0.0
+    assert result["bench"]["variant"] == [["bcddpg_bc", "algo.behaviour_critic_weight=1.0"]]
     # the breakdown re-enacts the update without a behaviour critic: not given for the variant
     assert set(result["breakdown"]) == {"bcddpg", "ddpg"}
     assert "bcddpg_bc" in capsys.readouterr().out

@@ -310,7 +310,7 @@ def test_action_penalty_spares_pre_activations_within_the_free_range(tmp_path):
     gradient = {}
     for free in (0.0, 0.05, float(pre.abs().max())):
         algorithm.config.action_penalty_free = free
-        penalty, stats = algorithm._action_penalty(sample)
+        penalty, stats = algorithm._actor_extras(sample)
         weight = algorithm.config.action_penalty
         assert torch.allclose(penalty, weight * (pre.abs() - free).clamp(min=0).pow(2).mean())
         assert torch.allclose(stats["action_preactivation_sq"], pre.pow(2).mean())
@@ -335,7 +335,7 @@ def test_slow_free_spares_a_range_with_its_own_slow_end_for_the_speed_action(tmp
                                torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.5, 0.0]).pow(2).mean())
     algorithm, sample, actor_pre = _trained_preactivations(
         tmp_path, "algo.action_penalty_free=0.2", "algo.action_penalty_slow_free=0.0")
-    penalty, _ = algorithm._action_penalty(sample)
+    penalty, _ = algorithm._actor_extras(sample)
     torch.testing.assert_close(penalty.detach(), algorithm.config.action_penalty
                                * outside_spared(actor_pre, 0.2, 0.0))
     assert penalty > 0

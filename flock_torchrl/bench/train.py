@@ -367,7 +367,7 @@ def _measure(subjects: dict[str, Subject], args, head: dict) -> dict:
               "bench": {k: getattr(args, k) for k in
                         ("repeats", "collect_batches", "updates", "prefill_frames",
                          "warmup_updates", "breakdown_updates", "num_envs", "batch_size",
-                         "seed", "override")},
+                         "seed", "override", "variant")},
               "buffer_size": {name: len(s.buffer) for name, s in subjects.items()},
               "figures": fig, "repeat_seconds": times}
     print_figures(fig, args)
@@ -376,10 +376,10 @@ def _measure(subjects: dict[str, Subject], args, head: dict) -> dict:
         from flock_torchrl.algorithms.ddpg import DDPG
 
         for name, s in subjects.items():
+            # the breakdown re-enacts DDPG.update step by step, without a behaviour critic
             if (type(s.algorithm).update is not DDPG.update
                     or getattr(s.algorithm, "_behaviour", None) is not None):
-                continue  # the breakdown re-enacts DDPG.update step by step, as configured
-                # without a behaviour critic
+                continue
             br = update_breakdown(s, args.breakdown_updates, args.profile_top)
             result["breakdown"][name] = br
             print_breakdown(name, br)
