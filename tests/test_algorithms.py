@@ -202,11 +202,14 @@ def test_init_from_across_runs_with_and_without_a_behaviour_critic(tmp_path):
     assert [g["lr"] for g in state["behaviour_critic"]["optimizer"]["param_groups"]] == [0.0003]
 
 
+NEEDS_PROPOSALS = r"behaviour_critic_weight=1(\.0)? needs squashed sub-actor proposals"
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["algo.behaviour_critic_weight=-1"], "behaviour_critic_weight=-1 must be >= 0"),
-    (["algo=ddpg", "algo.behaviour_critic_weight=1"], "needs sub-actors"),
+    (["algo=ddpg", "algo.behaviour_critic_weight=1"], NEEDS_PROPOSALS),
     (["algo.network.sub_actor_squash=false", "algo.proposal_penalty=0",
-      "algo.behaviour_critic_weight=1"], "needs sub-actors"),
+      "algo.behaviour_critic_weight=1"], NEEDS_PROPOSALS),
 ])
 def test_behaviour_critic_settings_are_checked(overrides, message):
     with pytest.raises(TrainConfigError, match=message):

@@ -164,7 +164,9 @@ def test_bad_twin_settings_are_rejected_by_name(override, message):
 
 
 def test_a_trained_bcddpg_actor_commands_every_uav_with_its_neighbour_window():
-    server = TwinServer(TwinConfig(base_port=0,
+    # stale_after_s past the three steps' wall time, however slow a cold first actor call is:
+    # the samples below are given once, at the start
+    server = TwinServer(TwinConfig(base_port=0, stale_after_s=5.0,
                                    policy="results/train_seed0/bcddpg_seed0_best.pt"))
     try:
         assert server.policy.history_length == 4

@@ -82,25 +82,15 @@ class DDPGConfig:
         if self.action_penalty_slow_free is not None and self.action_penalty_slow_free < 0:
             raise AlgorithmConfigError(f"algo.action_penalty_slow_free="
                                        f"{self.action_penalty_slow_free} must be >= 0 or null")
-        if self.proposal_penalty < 0:
-            raise AlgorithmConfigError(
-                f"algo.proposal_penalty={self.proposal_penalty} must be >= 0")
-        if self.proposal_penalty > 0 and (self.actor != "bcddpg"
-                                          or not self.network.sub_actor_squash):
-            raise AlgorithmConfigError(
-                f"algo.proposal_penalty={self.proposal_penalty} needs squashed sub-actor "
-                f"proposals (algo.actor=bcddpg, algo.network.sub_actor_squash=true); this "
-                f"actor is {self.actor!r} with sub_actor_squash={self.network.sub_actor_squash}")
-        if self.behaviour_critic_weight < 0:
-            raise AlgorithmConfigError(
-                f"algo.behaviour_critic_weight={self.behaviour_critic_weight} must be >= 0")
-        if self.behaviour_critic_weight > 0 and (self.actor != "bcddpg"
-                                                 or not self.network.sub_actor_squash):
-            raise AlgorithmConfigError(
-                f"algo.behaviour_critic_weight={self.behaviour_critic_weight} needs sub-actors "
-                f"whose proposals are actions (algo.actor=bcddpg, "
-                f"algo.network.sub_actor_squash=true); this actor is {self.actor!r} with "
-                f"sub_actor_squash={self.network.sub_actor_squash}")
+        for name in ("proposal_penalty", "behaviour_critic_weight"):  # on the proposals
+            value = getattr(self, name)
+            if value < 0:
+                raise AlgorithmConfigError(f"algo.{name}={value} must be >= 0")
+            if value > 0 and (self.actor != "bcddpg" or not self.network.sub_actor_squash):
+                raise AlgorithmConfigError(
+                    f"algo.{name}={value} needs squashed sub-actor proposals (algo.actor="
+                    f"bcddpg, algo.network.sub_actor_squash=true); this actor is "
+                    f"{self.actor!r} with sub_actor_squash={self.network.sub_actor_squash}")
         if not 0 <= self.policy_average_tau <= 1:
             raise AlgorithmConfigError(
                 f"algo.policy_average_tau={self.policy_average_tau} must be in [0, 1]")
