@@ -143,11 +143,14 @@ def build_config(config_class: type, values: dict[str, Any]):
     return config
 
 
-def scale_reward(transitions: TensorDictBase, factor: float) -> TensorDictBase:
-    """Multiply `("next", "agents", "reward")` by `factor` in place (what the critic sees)."""
+def scale_reward(transitions: TensorDictBase, factor: float,
+                 rewards: tuple[str, ...] = ("reward",)) -> TensorDictBase:
+    """Multiply each `("next", "agents", <reward>)` of `rewards` by `factor` in place (what the
+    critics see)."""
     if factor != 1.0:
-        key = ("next", "agents", "reward")
-        transitions.set(key, transitions.get(key) * factor)
+        for reward in rewards:
+            key = ("next", "agents", reward)
+            transitions.set(key, transitions.get(key) * factor)
     return transitions
 
 

@@ -200,13 +200,10 @@ class DDPG(Algorithm):
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         keys = self._observation_keys
-        rewards = ["reward"] + (["behaviour_reward"] if self._behaviour is not None else [])
+        rewards = ["reward"] + ([BEHAVIOUR_REWARD[-1]] if self._behaviour is not None else [])
         flat = flatten_active_agents(batch, keys + ["action"],
                                      keys + rewards + ["done", "terminated"])
-        if self._behaviour is not None:
-            key = ("next", *BEHAVIOUR_REWARD)
-            flat.set(key, flat.get(key) * self.config.reward_scale)
-        return scale_reward(flat, self.config.reward_scale)
+        return scale_reward(flat, self.config.reward_scale, tuple(rewards))
 
     def update(self, sample: TensorDictBase) -> dict[str, torch.Tensor]:
         losses = self.loss(sample)
