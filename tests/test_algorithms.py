@@ -166,6 +166,39 @@ def test_behaviour_critic_drives_each_sub_actor_by_its_own_head_only(tmp_path):
     assert all(g is None or not g.any() for g in grads)
 
 
+@pytest.mark.parametrize("detached", [False, True])
+def test_detached_proposals_leave_the_sub_actors_to_their_behaviour_heads(tmp_path, detached):
+    experiment = Experiment(train_config("algo.behaviour_critic_weight=1.0",
+                                         f"algo.proposals_detached={str(detached).lower()}"),
+                            tmp_path)
+    experiment.train(stop_after_frames=128)
+    algorithm, sample = experiment.algorithm, experiment.buffer.sample()
+    actor = algorithm._actor
+    modules = {key[-1]: m for m in actor.modules()  # the last module writing each key
+               for key in getattr(m, "out_keys", [])
+               if key[-1].startswith("a_") or key[-1] == "neighbour_encoding"}
+    assert len(modules) == 4  # three proposals and the neighbours' LSTM
+    sub_actors = [p for m in modules.values() for p in m.parameters()]
+    coupler = [p for m in actor.modules()
+               if getattr(m, "out_keys", None) == [("agents", "action_preactivation")]
+               for p in m.parameters()]
+    actor_loss = algorithm.loss(sample)["loss_actor"]
+    to_sub = torch.autograd.grad(actor_loss, sub_actors, retain_graph=True, allow_unused=True)
+    to_coupler = torch.autograd.grad(actor_loss, coupler, allow_unused=True)
+    assert any(g is not None and g.any() for g in to_coupler)
+    assert all(g is None or not g.any() for g in to_sub) == detached
+    # the proposals' own loss still reaches them; the proposals themselves are unchanged
+    extra, _ = algorithm._actor_extras(sample)
+    from_heads = torch.autograd.grad(extra, sub_actors, allow_unused=True)
+    assert any(g is not None and g.any() for g in from_heads)
+
+
+def test_detached_proposals_need_the_behaviour_critic():
+    with pytest.raises(TrainConfigError, match="proposals_detached=true leaves the sub-actors "
+                                               "nothing to learn from .* is 0.0"):
+        train_config("algo.proposals_detached=true")
+
+
 def test_behaviour_critic_bootstraps_only_transitions_that_did_not_terminate(tmp_path):
     experiment = Experiment(train_config("algo.behaviour_critic_weight=1.0"), tmp_path)
     experiment.train(stop_after_frames=128)

@@ -24,6 +24,7 @@ action_penalty_slow_free: null  # the slow end of the range spared for the speed
 proposal_penalty: 0.0  # weight of the same penalty on the pre-tanh proposals of the sub-actors (actor bcddpg, sub_actor_squash true); keeps them off the flat tails, where a proposal is a constant; 0: off
 policy_average_tau: 0.0  # > 0: the deployed and evaluated policy is an exponential average of the actor's weights, this rate per update (the online actor explores; its periodic F1 is logged as eval_online/); 0: the actor itself
 behaviour_critic_weight: 0.0  # > 0 (actor bcddpg, squashed proposals): a three-headed critic learns the target, neighbour and obstacle parts of the reward, and each sub-actor's proposal climbs its own head, with this weight beside the actor loss; 0: off (the paper's BCDDPG)
+proposals_detached: false  # true (needs behaviour_critic_weight > 0): the coupler reads the proposals detached, so each sub-actor learns from its behaviour head alone, not from Q through the coupler
 num_critics: 2  # twin critics; the target is the smallest estimate
 policy_noise: 0.2  # std of the clipped noise on the target actor's action
 noise_clip: 0.5  # that noise lies in [-noise_clip, noise_clip]

@@ -60,6 +60,7 @@ class DDPGConfig:
     proposal_penalty: float = 0.0  # weight of the same penalty on BCDDPG's sub-actor proposals
     policy_average_tau: float = 0.0  # > 0: deploy an exponential average of the actor's weights
     behaviour_critic_weight: float = 0.0  # > 0: each sub-actor's proposal climbs its behaviour's Q
+    proposals_detached: bool = False  # the coupler reads the proposals detached (needs the above)
 
     def __post_init__(self):
         if isinstance(self.network, dict):
@@ -91,6 +92,11 @@ class DDPGConfig:
                     f"algo.{name}={value} needs squashed sub-actor proposals (algo.actor="
                     f"bcddpg, algo.network.sub_actor_squash=true); this actor is "
                     f"{self.actor!r} with sub_actor_squash={self.network.sub_actor_squash}")
+        if self.proposals_detached and self.behaviour_critic_weight <= 0:
+            raise AlgorithmConfigError(
+                f"algo.proposals_detached=true leaves the sub-actors nothing to learn from "
+                f"without the behaviour critic; algo.behaviour_critic_weight is "
+                f"{self.behaviour_critic_weight}")
         if not 0 <= self.policy_average_tau <= 1:
             raise AlgorithmConfigError(
                 f"algo.policy_average_tau={self.policy_average_tau} must be in [0, 1]")
@@ -134,7 +140,8 @@ class DDPG(Algorithm):
             net = dataclasses.replace(net, egocentric=False)
         task = env_info.task if config.scale_observations else None
         self.action_dim = env_info.action_spec["agents", "action"].shape[-1]
-        actor = (make_bcddpg_actor(sizes, net, task, self.action_dim) if config.actor == "bcddpg"
+        actor = (make_bcddpg_actor(sizes, net, task, self.action_dim, config.proposals_detached)
+                 if config.actor == "bcddpg"
                  else make_mlp_actor(sizes, net, task, self.action_dim)).to(device)
         critic = self._make_critic(sizes, net, task).to(device)
         self.loss, critic_params = self._make_loss(actor, critic)

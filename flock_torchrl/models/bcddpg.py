@@ -89,10 +89,11 @@ def _frame_modules(net: NetworkConfig, blocks: list[str], sizes: dict[str, int])
 
 
 def make_bcddpg_actor(sizes: dict[str, int], net: NetworkConfig, task: TaskConfig | None = None,
-                      action_dim: int = 2) -> TensorDictSequential:
+                      action_dim: int = 2, detach_proposals: bool = False) -> TensorDictSequential:
     """Sub-actors for target (s_f), neighbours (LSTM over the window of past s_c in
     `("agents", "neighbour_history")`) and obstacles (s_o), each proposing an action, and a
-    coupler on [a_f, a_c, a_o, s] -> a in [-1, 1].
+    coupler on [a_f, a_c, a_o, s] -> a in [-1, 1]. With `detach_proposals` the coupler reads the
+    proposals detached: a loss on the action trains the coupler alone.
 
     `sizes` maps `obs_target`, `obs_neighbours`, `obs_obstacles`, `observation` to feature sizes;
     with `task`, inputs are brought to order one by `observation_scales(task)`.
@@ -115,7 +116,8 @@ def make_bcddpg_actor(sizes: dict[str, int], net: NetworkConfig, task: TaskConfi
                          in_keys=[keys["obs_obstacles"]], out_keys=[a_o]),
         TensorDictModule(ConcatMLP(3 * action_dim + sizes["observation"], action_dim,
                                    net.coupler_widths, net.activation,
-                                   input_scale=coupler_scale, final_init=net.final_layer_init),
+                                   input_scale=coupler_scale, final_init=net.final_layer_init,
+                                   detached_inputs=3 if detach_proposals else 0),
                          in_keys=[a_f, a_c, a_o, keys["observation"]],
                          out_keys=[ACTION_PREACTIVATION]),
         _squash(),

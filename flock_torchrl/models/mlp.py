@@ -76,17 +76,20 @@ def _input_scale(input_scale: torch.Tensor | None, in_features: int) -> torch.Te
 class ConcatMLP(nn.Module):
     """An MLP on the concatenation of its inputs along the feature dimension.
 
-    `input_scale` (optional, `[in_features]`) multiplies the concatenated input first.
+    `input_scale` (optional, `[in_features]`) multiplies the concatenated input first. The first
+    `detached_inputs` inputs are read detached: no gradient flows back through them.
     """
 
     def __init__(self, in_features: int, out_features: int, widths: Sequence[int],
                  activation: str, squash: bool = False, input_scale: torch.Tensor | None = None,
-                 final_init: float | None = None):
+                 final_init: float | None = None, detached_inputs: int = 0):
         super().__init__()
         self.mlp = make_mlp(in_features, out_features, widths, activation, squash, final_init)
         self.register_buffer("input_scale", _input_scale(input_scale, in_features))
+        self.detached_inputs = detached_inputs
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        inputs = [x.detach() if i < self.detached_inputs else x for i, x in enumerate(inputs)]
         return self.mlp(torch.cat(inputs, dim=-1) * self.input_scale)
 
 
