@@ -1,0 +1,2 @@
+- policies=['bcddpg_bcdet_seed82=results/recipes/bcddpg_bcdet_seed82_best.pt']
+- save_trajectories=false

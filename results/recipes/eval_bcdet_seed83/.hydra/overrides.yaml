@@ -1,0 +1,2 @@
+- policies=['bcddpg_bcdet_seed83=results/recipes/bcddpg_bcdet_seed83_best.pt']
+- save_trajectories=false
