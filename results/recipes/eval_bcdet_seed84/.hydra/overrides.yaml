@@ -1,0 +1,2 @@
+- policies=['bcddpg_bcdet_seed84=results/recipes/bcddpg_bcdet_seed84_best.pt']
+- save_trajectories=false

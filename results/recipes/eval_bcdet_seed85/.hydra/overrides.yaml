@@ -1,0 +1,2 @@
+- policies=['bcddpg_bcdet_seed85=results/recipes/bcddpg_bcdet_seed85_best.pt']
+- save_trajectories=false
