@@ -187,7 +187,7 @@ def test_detached_proposals_leave_the_sub_actors_to_their_behaviour_heads(tmp_pa
     to_coupler = torch.autograd.grad(actor_loss, coupler, allow_unused=True)
     assert any(g is not None and g.any() for g in to_coupler)
     assert all(g is None or not g.any() for g in to_sub) == detached
-    # the proposals' own loss still reaches them; the proposals themselves are unchanged
+    # the proposals' own loss (their behaviour heads, the proposal penalty) still reaches them
     extra, _ = algorithm._actor_extras(sample)
     from_heads = torch.autograd.grad(extra, sub_actors, allow_unused=True)
     assert any(g is not None and g.any() for g in from_heads)
