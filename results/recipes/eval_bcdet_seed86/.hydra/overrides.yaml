@@ -1,0 +1,2 @@
+- policies=['bcddpg_bcdet_seed86=results/recipes/bcddpg_bcdet_seed86_best.pt']
+- save_trajectories=false

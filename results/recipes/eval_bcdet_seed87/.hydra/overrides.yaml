@@ -1,0 +1,2 @@
+- policies=['bcddpg_bcdet_seed87=results/recipes/bcddpg_bcdet_seed87_best.pt']
+- save_trajectories=false
