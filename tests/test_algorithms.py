@@ -138,6 +138,17 @@ def test_proposal_penalty_needs_squashed_sub_actors():
             train_config("algo.proposal_penalty=0.01", *overrides)
 
 
+def _bcddpg_parts(actor):
+    """The modules of a BCDDPG actor by the key each writes last (`a_target`, `a_neighbours`,
+    `a_obstacles`, `neighbour_encoding`: the sub-actors and the neighbours' LSTM), and the
+    coupler."""
+    parts = {key[-1]: m for m in actor.modules() for key in getattr(m, "out_keys", [])
+             if key[-1].startswith("a_") or key[-1] == "neighbour_encoding"}
+    coupler = [m for m in actor.modules()
+               if getattr(m, "out_keys", None) == [("agents", "action_preactivation")]][0]
+    return parts, coupler
+
+
 def test_behaviour_critic_drives_each_sub_actor_by_its_own_head_only(tmp_path):
     experiment = Experiment(train_config("algo.behaviour_critic_weight=1.0"), tmp_path)
     experiment.train(stop_after_frames=128)  # before warm-up ends: stored, not yet updated
@@ -146,8 +157,7 @@ def test_behaviour_critic_drives_each_sub_actor_by_its_own_head_only(tmp_path):
     behaviour, actor = algorithm._behaviour, algorithm._actor
     actor_out = actor(sample.select(*actor.in_keys, strict=False))
     _, proposal_loss = behaviour.losses(sample, algorithm._next_target_action(sample), actor_out)
-    modules = {key[-1]: m for m in actor.modules()
-               for key in getattr(m, "out_keys", []) if key[-1].startswith("a_")}
+    modules, coupler = _bcddpg_parts(actor)
     target_params = list(modules["a_target"].parameters())
     got = torch.autograd.grad(proposal_loss, target_params, retain_graph=True)
     # the target sub-actor's gradient is that of its own head alone, -Q_b[0](s, a_f) / 3
@@ -159,8 +169,6 @@ def test_behaviour_critic_drives_each_sub_actor_by_its_own_head_only(tmp_path):
         assert torch.allclose(g, e, atol=1e-6)
     assert any(g.abs().sum() > 0 for g in got)
     # neither the critic's weights nor the coupler are moved by the proposals' loss
-    coupler = [m for m in actor.modules()
-               if getattr(m, "out_keys", None) == [("agents", "action_preactivation")]][0]
     untouched = list(behaviour.critic.parameters()) + list(coupler.parameters())
     grads = torch.autograd.grad(proposal_loss, untouched, allow_unused=True)
     assert all(g is None or not g.any() for g in grads)
@@ -174,14 +182,10 @@ def test_detached_proposals_leave_the_sub_actors_to_their_behaviour_heads(tmp_pa
     experiment.train(stop_after_frames=128)
     algorithm, sample = experiment.algorithm, experiment.buffer.sample()
     actor = algorithm._actor
-    modules = {key[-1]: m for m in actor.modules()  # the last module writing each key
-               for key in getattr(m, "out_keys", [])
-               if key[-1].startswith("a_") or key[-1] == "neighbour_encoding"}
+    modules, coupler_module = _bcddpg_parts(actor)
     assert len(modules) == 4  # three proposals and the neighbours' LSTM
     sub_actors = [p for m in modules.values() for p in m.parameters()]
-    coupler = [p for m in actor.modules()
-               if getattr(m, "out_keys", None) == [("agents", "action_preactivation")]
-               for p in m.parameters()]
+    coupler = list(coupler_module.parameters())
     actor_loss = algorithm.loss(sample)["loss_actor"]
     to_sub = torch.autograd.grad(actor_loss, sub_actors, retain_graph=True, allow_unused=True)
     to_coupler = torch.autograd.grad(actor_loss, coupler, allow_unused=True)

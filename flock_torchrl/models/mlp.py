@@ -89,7 +89,8 @@ class ConcatMLP(nn.Module):
         self.detached_inputs = detached_inputs
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        inputs = [x.detach() if i < self.detached_inputs else x for i, x in enumerate(inputs)]
+        if self.detached_inputs:
+            inputs = [x.detach() if i < self.detached_inputs else x for i, x in enumerate(inputs)]
         return self.mlp(torch.cat(inputs, dim=-1) * self.input_scale)
 
 
