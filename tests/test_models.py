@@ -162,6 +162,19 @@ def test_actions_are_in_bounds_for_every_network():
         assert q.shape == (2, 6, 1)
 
 
+@pytest.mark.parametrize("critic_activation, critic_layer", [(None, torch.nn.Sigmoid),
+                                                              ("relu", torch.nn.ReLU)])
+def test_critic_activation_defaults_to_the_actors(critic_activation, critic_layer):
+    sizes, task = observation_sizes(TaskConfig()), TaskConfig()
+    net = NetworkConfig(activation="sigmoid", critic_activation=critic_activation)
+    hidden = (torch.nn.Sigmoid, torch.nn.ReLU)
+    layers = {name: {type(m) for m in make(sizes, net, task).modules() if isinstance(m, hidden)}
+              for name, make in (("bcddpg", make_bcddpg_actor), ("mlp", make_mlp_actor),
+                                 ("critic", make_critic))}
+    assert layers == {"bcddpg": {torch.nn.Sigmoid}, "mlp": {torch.nn.Sigmoid},
+                      "critic": {critic_layer}}
+
+
 @pytest.mark.parametrize("squash", [True, False])
 def test_sub_actor_proposals_are_squashed_only_when_asked(squash):
     td = rollout()[:, 4]

@@ -4,6 +4,7 @@ name: bcddpg  # names the run folder
 actor: bcddpg  # bcddpg | mlp
 network:
   activation: relu  # hidden activation (paper: sigmoid, see experiment=paper)
+  critic_activation: null  # the critic's (value's) hidden activation; null: activation
   sub_actor_widths: [64, 64]  # hidden widths of each sub-actor
   lstm_hidden: 64  # LSTM size of the neighbour sub-actor
   coupler_widths: [128, 128]  # hidden widths of the coupler

@@ -4,6 +4,7 @@ name: ddpg  # names the run folder
 actor: mlp  # bcddpg | mlp
 network:
   activation: relu  # hidden activation (paper: sigmoid, see experiment=paper)
+  critic_activation: null  # the critic's (value's) hidden activation; null: activation
   sub_actor_widths: [64, 64]  # unused by the mlp actor
   lstm_hidden: 64  # unused by the mlp actor
   coupler_widths: [128, 128]  # unused by the mlp actor

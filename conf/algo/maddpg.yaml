@@ -4,6 +4,7 @@ name: maddpg  # names the run folder
 actor: bcddpg  # bcddpg (sub-actors + LSTM + coupler) | mlp
 network:
   activation: relu  # hidden activation
+  critic_activation: null  # the critic's (value's) hidden activation; null: activation
   sub_actor_widths: [64, 64]  # hidden widths of each BCDDPG sub-actor
   lstm_hidden: 64  # LSTM size of the neighbour sub-actor
   coupler_widths: [128, 128]  # hidden widths of the coupler

@@ -24,7 +24,7 @@ from flock_torchrl.algorithms.common import (Algorithm, AlgorithmConfigError, En
 from flock_torchrl.dynamics import BEHAVIOURS
 from flock_torchrl.models import NetworkConfig, make_bcddpg_actor, make_critic, make_mlp_actor
 from flock_torchrl.models.bcddpg import ACTION, OBSTACLE_ENCODERS, STATE_ACTION_VALUE
-from flock_torchrl.models.mlp import activation_class, recorded_proposals
+from flock_torchrl.models.mlp import ACTIVATIONS, recorded_proposals
 
 ACTOR_KINDS = ("bcddpg", "mlp")
 OBS_KEYS = ["obs_target", "obs_neighbours", "obs_obstacles", "observation"]
@@ -108,10 +108,11 @@ def validate_actor(actor: str, network: NetworkConfig) -> None:
     """The actor kind and network settings every actor-based algorithm shares."""
     if actor not in ACTOR_KINDS:
         raise AlgorithmConfigError(f"algo.actor={actor!r} is not one of {ACTOR_KINDS}")
-    try:
-        activation_class(network.activation)
-    except ValueError as error:
-        raise AlgorithmConfigError(f"algo.network.{error}") from error
+    for name in ("activation", "critic_activation"):
+        value = getattr(network, name)
+        if value not in ACTIVATIONS and not (value is None and name == "critic_activation"):
+            raise AlgorithmConfigError(f"algo.network.{name}={value!r} is not one of "
+                                       f"{sorted(ACTIVATIONS)}")
     if network.lstm_hidden < 1:
         raise AlgorithmConfigError(f"algo.network.lstm_hidden={network.lstm_hidden} must be >= 1")
     if network.obstacle_encoder not in OBSTACLE_ENCODERS:

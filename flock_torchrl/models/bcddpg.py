@@ -31,6 +31,7 @@ class NetworkConfig:
     """Sizes and activation of the actor and critic networks."""
 
     activation: str = "relu"  # hidden-layer activation (paper: sigmoid)
+    critic_activation: str | None = None  # the critics' and values' hidden layers; None: activation
     sub_actor_widths: list[int] = field(default_factory=lambda: [64, 64])  # BCDDPG sub-actors
     lstm_hidden: int = 64  # BCDDPG neighbour LSTM size
     coupler_widths: list[int] = field(default_factory=lambda: [128, 128])  # BCDDPG coupler
@@ -40,6 +41,10 @@ class NetworkConfig:
     critic_widths: list[int] = field(default_factory=lambda: [256, 256])
     egocentric: bool = True  # feed vectors in each UAV's heading frame (models/egocentric.py)
     final_layer_init: float | None = 3e-3  # output layers drawn from U(-x, x); null: default
+
+    @property
+    def critic_hidden_activation(self) -> str:
+        return self.activation if self.critic_activation is None else self.critic_activation
 
 
 class WindowLSTM(TensorDictModuleBase):
@@ -185,7 +190,7 @@ def make_critic(sizes: dict[str, int], net: NetworkConfig, task: TaskConfig | No
         scale = torch.cat((scale, torch.ones(action_dim)))
     keys = _input_keys(net, ["observation"])
     q = TensorDictModule(ConcatMLP(sizes["observation"] + action_dim, outputs, net.critic_widths,
-                                   net.activation, input_scale=scale,
+                                   net.critic_hidden_activation, input_scale=scale,
                                    final_init=net.final_layer_init),
                          in_keys=[keys["observation"], ACTION], out_keys=[STATE_ACTION_VALUE])
     return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), q)
@@ -195,7 +200,8 @@ def make_value(sizes: dict[str, int], net: NetworkConfig,
                task: TaskConfig | None = None) -> TensorDictSequential:
     """V(s_i) for PPO: an MLP on the UAV's own observation (critic widths)."""
     keys = _input_keys(net, ["observation"])
-    v = TensorDictModule(ConcatMLP(sizes["observation"], 1, net.critic_widths, net.activation,
+    v = TensorDictModule(ConcatMLP(sizes["observation"], 1, net.critic_widths,
+                                   net.critic_hidden_activation,
                                    input_scale=_scales(task, sizes)["observation"]),
                          in_keys=[keys["observation"]], out_keys=[("agents", "state_value")])
     return TensorDictSequential(*_frame_modules(net, ["observation"], sizes), v)

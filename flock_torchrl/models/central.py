@@ -50,7 +50,8 @@ def make_central_critic(sizes: dict[str, int], net: NetworkConfig, n_agents: int
         scale = torch.ones(sizes["observation"])
     keys = _input_keys(net, ["observation"])
     q = TensorDictModule(
-        CentralQ(n_agents, sizes["observation"], action_dim, net.critic_widths, net.activation,
+        CentralQ(n_agents, sizes["observation"], action_dim, net.critic_widths,
+                 net.critic_hidden_activation,
                  own_scale=scale, other_scale=scale, final_init=net.final_layer_init),
         in_keys=[keys["observation"], ("agents", "observation"), ACTION, STATUS],
         out_keys=[STATE_ACTION_VALUE])
@@ -79,7 +80,8 @@ def make_central_value(sizes: dict[str, int], net: NetworkConfig, n_agents: int,
         scale = torch.ones(sizes["observation"])
     keys = _input_keys(net, ["observation"])
     v = TensorDictModule(
-        CentralValue(n_agents, sizes["observation"], net.critic_widths, net.activation,
+        CentralValue(n_agents, sizes["observation"], net.critic_widths,
+                     net.critic_hidden_activation,
                      own_scale=scale, other_scale=scale),
         in_keys=[keys["observation"], ("agents", "observation"), STATUS],
         out_keys=[("agents", "state_value")])
