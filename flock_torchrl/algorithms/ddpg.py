@@ -108,9 +108,11 @@ def validate_actor(actor: str, network: NetworkConfig) -> None:
     """The actor kind and network settings every actor-based algorithm shares."""
     if actor not in ACTOR_KINDS:
         raise AlgorithmConfigError(f"algo.actor={actor!r} is not one of {ACTOR_KINDS}")
-    for name in ("activation", "critic_activation"):
-        value = getattr(network, name)
-        if value not in ACTIVATIONS and not (value is None and name == "critic_activation"):
+    activations = {"activation": network.activation}
+    if network.critic_activation is not None:  # None: the critics take `activation`
+        activations["critic_activation"] = network.critic_activation
+    for name, value in activations.items():
+        if not (isinstance(value, str) and value in ACTIVATIONS):
             raise AlgorithmConfigError(f"algo.network.{name}={value!r} is not one of "
                                        f"{sorted(ACTIVATIONS)}")
     if network.lstm_hidden < 1:
